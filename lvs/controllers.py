@@ -1,0 +1,113 @@
+"""The Controller protocol and the oracle (expert).
+
+Every controller - the oracle, IBVS, the pretrained networks and the DQN - has ``reset(episode)`` and
+``act(observation, info) -> action index``. The oracle sees the true poses in ``info``; learned
+controllers look only at ``observation``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Protocol
+
+import numpy as np
+
+from lvs.episodes import Episode
+from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS
+from lvs.scenes import OCC_RESOLUTION, ROBOT_RADIUS, Scene, load_scene
+
+
+class Controller(Protocol):
+    name: str
+
+    def reset(self, episode: Episode) -> None: ...
+
+    def act(self, observation: dict, info: dict) -> int: ...
+
+
+def _wrap_arr(a: np.ndarray) -> np.ndarray:
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
+
+
+def d_polar_batch(poses: np.ndarray, goal) -> np.ndarray:
+    """Vectorised ``lvs.geometry.d_polar`` over ``(N, 3)`` poses."""
+    dx, dy = goal[0] - poses[:, 0], goal[1] - poses[:, 1]
+    rho = np.hypot(dx, dy)
+    bearing = np.arctan2(dy, dx)
+    alpha = _wrap_arr(bearing - poses[:, 2])
+    beta = _wrap_arr(goal[2] - bearing)
+    small = rho < 0.05
+    alpha = np.where(small, 0.0, alpha)
+    beta = np.where(small, _wrap_arr(goal[2] - poses[:, 2]), beta)
+    return rho + 0.4 * np.abs(np.sin(alpha / 2)) + 0.4 * np.abs(np.sin(beta / 2))
+
+
+class Oracle:
+    """Expert with the true poses: a depth-``horizon`` exhaustive look-ahead over the 7 actions that
+    minimises d_polar, treats reaching the goal as best and steps into (inflated) obstacles as worst.
+
+    ``values`` after ``act`` holds the per-action values (negated best reachable cost) of the last step.
+    """
+
+    name = "oracle"
+
+    def __init__(self, horizon: int = 3, margin: float = 0.03):
+        self.horizon = horizon
+        self.margin = margin
+        offs = np.asarray(HEADING_OFFSETS)
+        # all action sequences of length `horizon`, first action slowest-varying
+        seqs = np.stack(np.meshgrid(*([np.arange(NUM_ACTIONS)] * horizon), indexing="ij"), -1).reshape(-1, horizon)
+        self._seqs = seqs
+        self._offs = offs[seqs]  # (S, horizon)
+        self._cum = np.cumsum(self._offs, axis=1)
+        self._scene: Scene | None = None
+        self.values = np.zeros(NUM_ACTIONS, dtype=np.float32)
+
+    def reset(self, episode: Episode) -> None:
+        if self._scene is None or self._scene.scene_id != episode.scene:
+            self._scene = load_scene(episode.scene)
+            self._clear = self._scene.clearance_map
+        self._goal = episode.goal_pose
+
+    def set_scene(self, scene: Scene) -> None:
+        self._scene = scene
+        self._clear = scene.clearance_map
+
+    def _blocked(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        c = self._clear
+        i = np.clip((x / OCC_RESOLUTION).astype(int), 0, c.shape[1] - 1)
+        j = np.clip((y / OCC_RESOLUTION).astype(int), 0, c.shape[0] - 1)
+        outside = (x < 0) | (y < 0) | (x >= c.shape[1] * OCC_RESOLUTION) | (y >= c.shape[0] * OCC_RESOLUTION)
+        return outside | (c[j, i] < ROBOT_RADIUS + self.margin)
+
+    def action_values(self, pose, goal) -> np.ndarray:
+        x0, y0, th0 = pose
+        th = th0 + self._cum  # (S, H)
+        x = x0 + STEP_FORWARD * np.cumsum(np.cos(th), axis=1)
+        y = y0 + STEP_FORWARD * np.cumsum(np.sin(th), axis=1)
+        S, H = th.shape
+        flat = np.stack([x.ravel(), y.ravel(), th.ravel()], 1)
+        d = d_polar_batch(flat, goal).reshape(S, H)
+        rho = np.hypot(goal[0] - x, goal[1] - y)
+        blocked = self._blocked(x.ravel(), y.ravel()).reshape(S, H)
+        # first index where success / collision occurs (H if never)
+        succ_at = np.where((rho <= SUCCESS_RADIUS).any(1), np.argmax(rho <= SUCCESS_RADIUS, 1), H)
+        coll_at = np.where(blocked.any(1), np.argmax(blocked, 1), H)
+        cost = d[:, -1].copy()
+        reached = succ_at < coll_at
+        # success: better than any non-success; earlier (and better-aligned) is better
+        ds = d[np.arange(S), np.minimum(succ_at, H - 1)]
+        cost = np.where(reached, -10.0 + succ_at + ds, cost)
+        cost = np.where((coll_at < H) & ~reached, 100.0 - coll_at, cost)
+        per_first = cost.reshape(NUM_ACTIONS, -1).min(1)
+        return -per_first
+
+    def act(self, observation: dict, info: dict) -> int:
+        pose = info["pose"]
+        goal = info.get("goal", self._goal)
+        self.values = self.action_values(pose, goal).astype(np.float32)
+        return int(np.argmax(self.values))
+
+
+def heading_to(pose, point) -> float:
+    return math.atan2(point[1] - pose[1], point[0] - pose[0])

@@ -1,0 +1,149 @@
+"""Dense ground-truth correspondence between two views of the planar robot (CONTRACTS §2), and the
+corruptions the paper studies. numpy (+ OpenCV's box filter for smoothing); pure functions.
+
+For current pixel (u, v) the goal view sees the same surface point at (u + du, v + dv). Both cameras
+share the same height and a horizontal optical axis, so the transform between them is a rotation
+about the vertical axis plus a horizontal translation; the maths below uses that to stay cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from lvs.camera import NEAR, Intrinsics, pixel_rays
+
+DEPTH_TOLERANCE = 0.1
+MAX_VALID_DEPTH = 0.99 * 30.0
+
+
+@lru_cache(maxsize=8)
+def _grid(K: Intrinsics):
+    ru, rv = pixel_rays(K)
+    u = np.arange(K.width, dtype=np.float32)[None, :].repeat(K.height, 0)
+    v = np.arange(K.height, dtype=np.float32)[:, None].repeat(K.width, 1)
+    row_base = (np.arange(K.height, dtype=np.int64) * K.width)[:, None]
+    return ru, rv, u, v, row_base
+
+
+def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pose, K: Intrinsics) -> np.ndarray:
+    """``H x W x 3`` float32 map ``(du, dv, valid)`` from the current view at ``pose`` to the goal view.
+
+    ``depth`` and ``goal_depth`` are metric z-depth images of the two views. A pixel is valid when its
+    surface point is in front of the goal camera, lands inside the goal image and agrees with the goal
+    depth at the nearest goal pixel within ``DEPTH_TOLERANCE`` metres. Invalid pixels are all zero.
+    """
+    ru, rv, u, v, _ = _grid(K)
+    Z = np.asarray(depth, dtype=np.float32)
+    Zg_img = np.asarray(goal_depth, dtype=np.float32)
+    dth = goal_pose[2] - pose[2]
+    c, s = np.float32(math.cos(dth)), np.float32(math.sin(dth))
+    # translation of the current camera centre, expressed in the goal camera's (x right, z forward)
+    ex, ey = pose[0] - goal_pose[0], pose[1] - goal_pose[1]
+    cg, sg = math.cos(goal_pose[2]), math.sin(goal_pose[2])
+    tx = np.float32(ex * sg - ey * cg)
+    tz = np.float32(ex * cg + ey * sg)
+
+    xg = Z * (s + ru * c) + tx
+    zg = Z * (c - ru * s) + tz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.float32(1.0) / zg
+        du = (xg - ru * zg) * inv * np.float32(K.fx)
+        dv = rv * (Z - zg) * inv * np.float32(K.fy)
+    ug = u + du
+    vg = v + dv
+    ui = np.floor(ug + 0.5)
+    vi = np.floor(vg + 0.5)
+    valid = (zg > NEAR) & (Z < MAX_VALID_DEPTH) & (ui >= 0) & (ui < K.width) & (vi >= 0) & (vi < K.height)
+    flat = np.where(valid, vi * K.width + ui, 0).astype(np.intp)
+    zg_seen = Zg_img.reshape(-1)[flat]
+    valid &= np.abs(zg_seen - zg) < DEPTH_TOLERANCE
+    out = np.empty((K.height, K.width, 3), dtype=np.float32)
+    np.multiply(du, valid, out=out[..., 0])
+    np.multiply(dv, valid, out=out[..., 1])
+    out[..., 2] = valid
+    # NaN * False is NaN: scrub anything non-finite (zg == 0 exactly)
+    if not np.isfinite(out[..., :2]).all():
+        out[~np.isfinite(out)] = 0.0
+    return out
+
+
+def overlap(cmap: np.ndarray) -> int:
+    """Number of valid pixels of a correspondence map."""
+    return int(np.count_nonzero(cmap[..., 2] > 0.5))
+
+
+def min_overlap(width: int, height: int) -> int:
+    """The qualifying overlap, 1/256 of the image (16 x 16 at 256 x 256)."""
+    return int(math.ceil(width * height / 256))
+
+
+# --------------------------------------------------------------------------- corruptions
+
+
+def add_offset_noise(cmap: np.ndarray, sigma_px: float, rng: np.random.Generator) -> np.ndarray:
+    """Gaussian noise of std ``sigma_px`` on the offsets of valid pixels."""
+    out = cmap.copy()
+    if sigma_px > 0:
+        valid = out[..., 2:3] > 0.5
+        noise = rng.normal(0.0, sigma_px, size=out[..., :2].shape).astype(np.float32)
+        out[..., :2] += noise * valid
+    return out
+
+
+def drop_coverage(cmap: np.ndarray, coverage: float, rng: np.random.Generator) -> np.ndarray:
+    """Keep each valid correspondence with probability ``coverage``; dropped pixels become invalid zeros."""
+    if not 0.0 <= coverage <= 1.0:
+        raise ValueError(f"coverage must be in [0, 1], got {coverage}")
+    out = cmap.copy()
+    drop = rng.random(out.shape[:2]) >= coverage
+    out[drop] = 0.0
+    return out
+
+
+def smooth(cmap: np.ndarray, kernel: int = 5) -> np.ndarray:
+    """Averaging filter over the map (the paper's test-time smoothing).
+
+    Offsets are averaged over the valid pixels of each ``kernel x kernel`` window (a normalised box
+    filter), so holes left by dropout are filled from their neighbours; a pixel is valid after
+    smoothing when any pixel of its window was.
+    """
+    if kernel <= 1:
+        return cmap.copy()
+    valid = cmap[..., 2].astype(np.float32)
+    num = cv2.blur(cmap[..., :2] * valid[..., None], (kernel, kernel), borderType=cv2.BORDER_CONSTANT)
+    den = cv2.blur(valid, (kernel, kernel), borderType=cv2.BORDER_CONSTANT)
+    out = np.zeros_like(cmap)
+    has = den > 1e-6
+    out[..., 0] = np.where(has, num[..., 0] / np.maximum(den, 1e-6), 0.0)
+    out[..., 1] = np.where(has, num[..., 1] / np.maximum(den, 1e-6), 0.0)
+    out[..., 2] = has
+    return out
+
+
+def warp_goal_to_current(goal_img: np.ndarray, cmap: np.ndarray) -> np.ndarray:
+    """Sample the goal image at (u + du, v + dv) for every current pixel (bilinear)."""
+    h, w = cmap.shape[:2]
+    u = np.arange(w, dtype=np.float32)[None, :] + cmap[..., 0]
+    v = np.arange(h, dtype=np.float32)[:, None] + cmap[..., 1]
+    return cv2.remap(goal_img, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def colorize(cmap: np.ndarray, max_px: float | None = None) -> np.ndarray:
+    """Optical-flow style colouring (hue = direction, value = magnitude); invalid pixels black. uint8 RGB."""
+    du, dv, valid = cmap[..., 0], cmap[..., 1], cmap[..., 2] > 0.5
+    mag, ang = cv2.cartToPolar(du.astype(np.float32), dv.astype(np.float32))
+    if max_px is None:
+        max_px = float(np.percentile(mag[valid], 99)) if valid.any() else 1.0
+    hsv = np.zeros(cmap.shape[:2] + (3,), dtype=np.uint8)
+    hsv[..., 0] = (ang * 90 / np.pi).astype(np.uint8)
+    hsv[..., 1] = 255
+    hsv[..., 2] = np.clip(mag / max(max_px, 1e-6) * 255, 0, 255).astype(np.uint8)
+    hsv[..., 2][valid] = np.maximum(hsv[..., 2][valid], 40)
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    rgb[~valid] = 0
+    return rgb

@@ -1,0 +1,187 @@
+"""Gymnasium environment ``lvs/ServoNav-v0`` (CONTRACTS §5).
+
+The robot sees its current view and a goal view; 7 discrete actions (CONTRACTS §1). Observations:
+``rgb``, ``goal_rgb`` (uint8 H x W x 3), ``depth``, ``goal_depth`` (float32 metres) and
+``correspondence`` (float32 H x W x 3, GT map current -> goal). ``reset(options={"episode": ep})``
+takes an explicit :class:`lvs.episodes.Episode` (or its dict); without one it samples a start/goal
+pair with the paper's rules and the 1/256 overlap check from the env's scenes.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lvs.camera import DEFAULT_RESOLUTION, FAR, check_resolution
+from lvs.correspondence import correspondence_map, min_overlap, overlap
+from lvs.episodes import Episode, RejectionStats, sample_goal, sample_start
+from lvs.geometry import (
+    DEFAULT_MAX_STEPS,
+    DISTANCES,
+    NUM_ACTIONS,
+    REWARDS,
+    d_polar,
+    is_success,
+    step_pose,
+)
+from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
+from lvs.sim import World
+
+DEFAULT_SCENE = "textured_0000"
+
+
+class ServoNavEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        scenes: str | list[str] | None = None,
+        resolution: int = DEFAULT_RESOLUTION,
+        max_steps: int = DEFAULT_MAX_STEPS,
+        reward: str = "dist-minimize",
+        distance: str = "polar",
+        success_bonus: float = 0.0,
+        renderer: str = "tiny",
+        render_mode: str | None = None,
+        max_sample_tries: int = 200,
+    ):
+        if scenes is None:
+            scenes = [DEFAULT_SCENE]
+        elif isinstance(scenes, str):
+            scenes = default_scene_ids(scenes) if scenes in ("train", "test") else [scenes]
+        if reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; use one of {', '.join(REWARDS)}")
+        if distance not in DISTANCES:
+            raise ValueError(f"unknown distance {distance!r}; use one of {', '.join(DISTANCES)}")
+        self.scene_ids = list(scenes)
+        self.resolution = check_resolution(resolution)
+        self.max_steps = int(max_steps)
+        self.reward_name, self.distance_name = reward, distance
+        self._reward_fn, self._dist_fn = REWARDS[reward], DISTANCES[distance]
+        self.success_bonus = float(success_bonus)
+        self.renderer = renderer
+        self.render_mode = render_mode
+        self.max_sample_tries = max_sample_tries
+        self._worlds: dict[str, World] = {}
+        self.rejections = RejectionStats()
+        n = self.resolution
+        img = spaces.Box(0, 255, (n, n, 3), np.uint8)
+        dep = spaces.Box(0.0, FAR, (n, n), np.float32)
+        self.observation_space = spaces.Dict(
+            {
+                "rgb": img,
+                "goal_rgb": img,
+                "depth": dep,
+                "goal_depth": dep,
+                "correspondence": spaces.Box(-np.inf, np.inf, (n, n, 3), np.float32),
+            }
+        )
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+        self.episode: Episode | None = None
+        self.world: World | None = None
+
+    # ------------------------------------------------------------------ worlds
+    def world_for(self, sid: str) -> World:
+        if sid not in self._worlds:
+            self._worlds[sid] = World(load_scene(sid), self.resolution, renderer=self.renderer)
+        return self._worlds[sid]
+
+    @property
+    def intrinsics(self):
+        return (self.world or self.world_for(self.scene_ids[0])).intrinsics
+
+    # ------------------------------------------------------------------ episodes
+    def sample_episode(self, rng: np.random.Generator, scene: str | None = None) -> Episode:
+        """A start/goal pair with the paper's rules and at least 1/256 image overlap."""
+        need = min_overlap(self.resolution, self.resolution)
+        for _ in range(self.max_sample_tries):
+            sid = scene or self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+            world = self.world_for(sid)
+            start, why = sample_start(world.scene, rng)
+            if start is None:
+                self.rejections[why] += 1
+                continue
+            goal, why = sample_goal(world.scene, start, rng)
+            if goal is None:
+                self.rejections[why] += 1
+                continue
+            _, dg = world.render(goal)
+            _, ds = world.render(start)
+            ov = overlap(correspondence_map(ds, start, dg, goal, world.intrinsics))
+            if ov < need:
+                self.rejections["low_overlap"] += 1
+                continue
+            self.rejections["accepted"] += 1
+            return Episode(sid, start, goal, overlap_px=ov, d_init=d_polar(start, goal))
+        raise RuntimeError(f"no valid episode after {self.max_sample_tries} tries in {self.scene_ids}")
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        ep = (options or {}).get("episode")
+        if ep is None:
+            ep = self.sample_episode(self.np_random)
+        elif isinstance(ep, dict):
+            ep = Episode.from_dict(ep)
+        self.episode = ep
+        self.world = self.world_for(ep.scene)
+        self.pose = tuple(float(v) for v in ep.start_pose)
+        self.goal = tuple(float(v) for v in ep.goal_pose)
+        self.goal_rgb, self.goal_depth = self.world.render(self.goal)
+        self.steps = 0
+        self.d_init = self._dist_fn(self.pose, self.goal)
+        self._d = self.d_init
+        self.collided = False
+        obs = self._observe()
+        return obs, self._info(success=False)
+
+    def _observe(self) -> dict:
+        rgb, depth = self.world.render(self.pose)
+        self._rgb = rgb
+        cmap = correspondence_map(depth, self.pose, self.goal_depth, self.goal, self.world.intrinsics)
+        return {"rgb": rgb, "goal_rgb": self.goal_rgb, "depth": depth, "goal_depth": self.goal_depth, "correspondence": cmap}
+
+    def _info(self, success: bool) -> dict:
+        return {
+            "pose": self.pose,
+            "goal": self.goal,
+            "scene": self.episode.scene,
+            "d_polar": d_polar(self.pose, self.goal),
+            "distance": self._d,
+            "success": success,
+            "collision": self.collided,
+            "steps": self.steps,
+        }
+
+    def step(self, action):
+        if self.episode is None:
+            raise RuntimeError("call reset() before step()")
+        action = int(action)
+        new = step_pose(self.pose, action)
+        self.steps += 1
+        if self.world.scene.segment_collides(self.pose, new, ROBOT_RADIUS):
+            # the robot stops where it was; the episode ends as a failure with reward 0
+            self.collided = True
+            obs = self._observe()
+            return obs, 0.0, True, False, self._info(success=False)
+        self.pose = new
+        d = self._dist_fn(self.pose, self.goal)
+        reward = self._reward_fn(self._d, d, self.d_init)
+        self._d = d
+        success = is_success(self.pose, self.goal)
+        if success:
+            reward += self.success_bonus
+        obs = self._observe()
+        truncated = (not success) and self.steps >= self.max_steps
+        return obs, float(reward), bool(success), bool(truncated), self._info(success=success)
+
+    def render(self):
+        if self.render_mode == "rgb_array" and self.episode is not None:
+            return np.concatenate([self._rgb, self.goal_rgb], axis=1)
+        return None
+
+    def close(self):
+        for w in self._worlds.values():
+            w.close()
+        self._worlds.clear()
+        self.world = None

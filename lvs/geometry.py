@@ -1,0 +1,129 @@
+"""Planar robot geometry: poses, the 7 discrete actions, distances and rewards (CONTRACTS §1).
+
+numpy only; no simulator import. A pose is ``(x, y, theta)`` in metres / radians, theta CCW from +x,
+wrapped to (-pi, pi].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Heading offsets of the 7 actions, index 0 = hardest right turn (CONTRACTS §1).
+HEADING_OFFSETS: tuple[float, ...] = (
+    -math.pi / 4,
+    -math.pi / 6,
+    -math.pi / 15,
+    0.0,
+    math.pi / 15,
+    math.pi / 6,
+    math.pi / 4,
+)
+#: Forward distance of every action, metres.
+STEP_FORWARD = 0.1
+NUM_ACTIONS = len(HEADING_OFFSETS)
+#: ``[forward_m, heading_offset_rad]`` per action, as stored in ``meta/lvs.json``.
+ACTIONS: list[list[float]] = [[STEP_FORWARD, a] for a in HEADING_OFFSETS]
+
+SUCCESS_RADIUS = 0.2
+DEFAULT_MAX_STEPS = 50
+SHORT_MAX_STEPS = 10
+LONG_MIN_STEPS = 15
+_RHO_SMALL = 0.05
+
+
+def wrap(a: float) -> float:
+    """Wrap an angle to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
+
+def chord(a: float) -> float:
+    """Chord length of an angle on the unit circle, ``2|sin(a/2)|`` (smooth, wrap-free)."""
+    return 2.0 * abs(math.sin(a / 2.0))
+
+
+def step_pose(pose, action: int) -> tuple[float, float, float]:
+    """Pose after one action: rotate by its heading offset, then move ``STEP_FORWARD`` along the new heading."""
+    if not 0 <= int(action) < NUM_ACTIONS:
+        raise ValueError(f"action must be in 0..{NUM_ACTIONS - 1}, got {action}")
+    x, y, th = pose
+    th2 = wrap(th + HEADING_OFFSETS[int(action)])
+    return (x + STEP_FORWARD * math.cos(th2), y + STEP_FORWARD * math.sin(th2), th2)
+
+
+def polar_errors(pose, goal) -> tuple[float, float, float]:
+    """``(rho, alpha, beta)`` of the goal in the robot's frame, with the small-rho rule of CONTRACTS §1."""
+    x, y, th = pose
+    xg, yg, thg = goal
+    rho = math.hypot(xg - x, yg - y)
+    if rho < _RHO_SMALL:
+        return rho, 0.0, wrap(thg - th)
+    bearing = math.atan2(yg - y, xg - x)
+    return rho, wrap(bearing - th), wrap(thg - bearing)
+
+
+def d_polar(pose, goal) -> float:
+    """``rho + 0.2 chord(alpha) + 0.2 chord(beta)`` (the paper's d_polar with chord angles)."""
+    rho, alpha, beta = polar_errors(pose, goal)
+    return rho + 0.2 * chord(alpha) + 0.2 * chord(beta)
+
+
+def d_pose(pose, goal) -> float:
+    """LaValle's pose distance ``rho + 0.3 chord(theta_g - theta)``."""
+    rho = math.hypot(goal[0] - pose[0], goal[1] - pose[1])
+    return rho + 0.3 * chord(goal[2] - pose[2])
+
+
+DISTANCES = {"polar": d_polar, "pose": d_pose}
+
+
+def reward_dist_minimize(d_prev: float, d_now: float, d_init: float) -> float:
+    """The paper's DistMinimize: ``max(0, min(d_prev/d_init, 1) - min(d_now/d_init, 1))``."""
+    if d_init <= 0:
+        return 0.0
+    return max(0.0, min(d_prev / d_init, 1.0) - min(d_now / d_init, 1.0))
+
+
+def reward_progress(d_prev: float, d_now: float, d_init: float) -> float:
+    """Sadeghi's Progress: ``max(0, 1 - min(d_now, d_init)/d_init)`` (``d_prev`` unused)."""
+    del d_prev
+    if d_init <= 0:
+        return 0.0
+    return max(0.0, 1.0 - min(d_now, d_init) / d_init)
+
+
+REWARDS = {"dist-minimize": reward_dist_minimize, "progress": reward_progress}
+
+
+def position_error(pose, goal) -> float:
+    return math.hypot(goal[0] - pose[0], goal[1] - pose[1])
+
+
+def heading_error(pose, goal) -> float:
+    """Absolute wrapped heading difference, radians in [0, pi]."""
+    return abs(wrap(goal[2] - pose[2]))
+
+
+def is_success(pose, goal) -> bool:
+    return position_error(pose, goal) <= SUCCESS_RADIUS
+
+
+def range_class(oracle_steps: int) -> str:
+    """``short`` (<= 10 oracle steps), ``long`` (>= 15) or ``mid`` (counted only overall)."""
+    if oracle_steps <= SHORT_MAX_STEPS:
+        return "short"
+    if oracle_steps >= LONG_MIN_STEPS:
+        return "long"
+    return "mid"
+
+
+def relative_pose(pose, goal) -> np.ndarray:
+    """Goal pose expressed in the frame of ``pose``: ``(dx_forward, dy_left, dtheta)``."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    dx, dy = goal[0] - x, goal[1] - y
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(goal[2] - th)])

@@ -1,0 +1,59 @@
+"""The one rollout loop: every controller (oracle, IBVS, learned policies) is driven through it by
+datagen, finetune evaluation and ``lvs eval``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+from lvs.controllers import Controller
+from lvs.episodes import Episode
+from lvs.geometry import heading_error, position_error
+
+
+@dataclass
+class EpisodeRecord:
+    episode: Episode
+    poses: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    rewards: list = field(default_factory=list)
+    success: bool = False
+    collision: bool = False
+    steps: int = 0
+    final_position_error_m: float = 0.0
+    final_heading_error_rad: float = 0.0
+
+    @property
+    def path_length(self) -> float:
+        import math
+
+        return sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(self.poses, self.poses[1:]))
+
+
+#: ``on_step(obs, info, action, reward, terminated, truncated, next_info, controller)`` is called once
+#: per step *before* the environment advances the observation the controller acted on is ``obs``.
+StepHook = Callable[..., None]
+
+
+def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook | None = None) -> EpisodeRecord:
+    """Drive ``controller`` on ``episode`` in ``env`` until success, collision or the step limit."""
+    obs, info = env.reset(options={"episode": episode})
+    controller.reset(env.episode)
+    rec = EpisodeRecord(env.episode, poses=[info["pose"]])
+    while True:
+        action = int(controller.act(obs, info))
+        nobs, reward, terminated, truncated, ninfo = env.step(action)
+        if on_step is not None:
+            on_step(obs, info, action, reward, terminated, truncated, ninfo, controller)
+        rec.actions.append(action)
+        rec.rewards.append(reward)
+        rec.poses.append(ninfo["pose"])
+        obs, info = nobs, ninfo
+        if terminated or truncated:
+            break
+    rec.success = bool(info["success"])
+    rec.collision = bool(info["collision"])
+    rec.steps = info["steps"]
+    rec.final_position_error_m = position_error(info["pose"], info["goal"])
+    rec.final_heading_error_rad = heading_error(info["pose"], info["goal"])
+    return rec
