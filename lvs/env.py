@@ -74,7 +74,8 @@ class ServoNavEnv(gym.Env):
                 "goal_rgb": img,
                 "depth": dep,
                 "goal_depth": dep,
-                "correspondence": spaces.Box(-np.inf, np.inf, (n, n, 3), np.float32),
+                # |du|, |dv| < n: a valid target lies inside the goal image
+                "correspondence": spaces.Box(-float(n), float(n), (n, n, 3), np.float32),
             }
         )
         self.action_space = spaces.Discrete(NUM_ACTIONS)
@@ -139,7 +140,14 @@ class ServoNavEnv(gym.Env):
         rgb, depth = self.world.render(self.pose)
         self._rgb = rgb
         cmap = correspondence_map(depth, self.pose, self.goal_depth, self.goal, self.world.intrinsics)
-        return {"rgb": rgb, "goal_rgb": self.goal_rgb, "depth": depth, "goal_depth": self.goal_depth, "correspondence": cmap}
+        # fresh goal arrays each step: callers may keep (and modify) what they were given
+        return {
+            "rgb": rgb,
+            "goal_rgb": self.goal_rgb.copy(),
+            "depth": depth,
+            "goal_depth": self.goal_depth.copy(),
+            "correspondence": cmap,
+        }
 
     def _info(self, success: bool) -> dict:
         return {

@@ -37,11 +37,11 @@ def test_points_project_to_rendered_centroids(size):
         lateral = rng.uniform(-0.7, 0.7) * z
         vertical = rng.uniform(-0.7, 0.7) * z
         center = np.array([z, -lateral, camera_center(pose)[2] - vertical])
-        body = _disc(world, center, 0.04 * z * 256 / size)
+        body = _disc(world, center, 7.0 * z / K.fx)  # about 7 px radius
         rgb, _ = world.render(pose)
         world.remove_body(body)
-        mask = (rgb[..., 0] > 200) & (rgb[..., 1] < 60) & (rgb[..., 2] < 60)
-        assert mask.sum() > 30
+        mask = (rgb[..., 0].astype(int) - rgb[..., 1]) > 80  # the red disc on the white background
+        assert mask.sum() > 100
         vs, us = np.nonzero(mask)
         uv = project(world_to_camera(center[None], pose), K)[0]
         errs.append(np.hypot(us.mean() - uv[0], vs.mean() - uv[1]))

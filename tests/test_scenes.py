@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+
+from lvs.scenes import FAMILIES, ROBOT_RADIUS, default_scene_ids, load_scene, make_scene
+
+
+def test_default_split_sizes_and_disjoint_ids():
+    train, test = default_scene_ids("train"), default_scene_ids("test")
+    assert len(train) == 16 and len(test) == 6
+    assert not set(train) & set(test)
+    assert {load_scene(s).family for s in test} == set(FAMILIES)
+    with pytest.raises(ValueError):
+        default_scene_ids("val")
+
+
+def test_same_id_same_scene():
+    for fam in FAMILIES:
+        a, b = make_scene(fam, 3), make_scene(fam, 3)
+        assert a.layout_hash == b.layout_hash
+        assert [x.texture.key for x in a.boxes] == [x.texture.key for x in b.boxes]
+        assert a.boxes == b.boxes
+        assert make_scene(fam, 4).layout_hash != a.layout_hash
+
+
+def test_train_and_test_disjoint_in_layout_and_textures():
+    train = [load_scene(s) for s in default_scene_ids("train")]
+    test = [load_scene(s) for s in default_scene_ids("test")]
+    assert not {s.layout_hash for s in train} & {s.layout_hash for s in test}
+    train_tex = set().union(*(s.texture_keys for s in train))
+    test_tex = set().union(*(s.texture_keys for s in test))
+    assert train_tex and test_tex and not train_tex & test_tex
+    # not only different seeds: the test set uses other pattern generators
+    pat = lambda scenes: {b.texture.pattern for s in scenes for b in s.boxes if b.texture.pattern != "plain"}
+    assert not pat(train) & pat(test)
+    assert all(s.split == "test" for s in test) and all(s.split == "train" for s in train)
+
+
+def test_families_look_as_described():
+    tex, plain, corr = make_scene("textured", 1), make_scene("nontextured", 1), make_scene("corridor", 1)
+    assert any(b.kind == "furniture" for b in tex.boxes)
+    assert not any(b.kind == "furniture" for b in plain.boxes)
+    assert all(b.texture.pattern == "plain" for b in plain.boxes)
+    assert all(b.texture.pattern != "plain" for b in corr.boxes if b.kind == "wall")
+    # a corridor is long and thin: most of its bounding box is solid
+    assert (corr.labels < 0).mean() > 0.4
+
+
+def test_occupancy_and_collision_agree():
+    rng = np.random.default_rng(0)
+    for fam in FAMILIES:
+        s = make_scene(fam, 2)
+        occ = s.occupancy
+        assert occ.dtype == bool and occ.any() and (~occ).any()
+        for _ in range(50):
+            x, y, _ = s.sample_free_pose(rng)
+            assert not s.collides(x, y)
+        # walls are obstacles: the centre of any wall collides
+        wall = next(b for b in s.boxes if b.kind == "wall")
+        assert s.collides(wall.center[0], wall.center[1])
+        assert s.collides(-1.0, -1.0)  # outside the building
+        assert ROBOT_RADIUS > 0
