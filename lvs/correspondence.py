@@ -23,10 +23,9 @@ MAX_VALID_DEPTH = 0.99 * 30.0
 @lru_cache(maxsize=8)
 def _grid(K: Intrinsics):
     ru, rv = pixel_rays(K)
-    u = np.arange(K.width, dtype=np.float32)[None, :].repeat(K.height, 0)
-    v = np.arange(K.height, dtype=np.float32)[:, None].repeat(K.width, 1)
-    row_base = (np.arange(K.height, dtype=np.int64) * K.width)[:, None]
-    return ru, rv, u, v, row_base
+    u = np.arange(K.width, dtype=np.float32)[None, :]
+    v = np.arange(K.height, dtype=np.float32)[:, None]
+    return ru, rv, u, v
 
 
 def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pose, K: Intrinsics) -> np.ndarray:
@@ -36,7 +35,9 @@ def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pos
     surface point is in front of the goal camera, lands inside the goal image and agrees with the goal
     depth at the nearest goal pixel within ``DEPTH_TOLERANCE`` metres. Invalid pixels are all zero.
     """
-    ru, rv, u, v, _ = _grid(K)
+    if K.fx != K.fy:
+        raise ValueError("correspondence_map assumes square pixels (fx == fy)")
+    ru, rv, u, v = _grid(K)
     Z = np.asarray(depth, dtype=np.float32)
     Zg_img = np.asarray(goal_depth, dtype=np.float32)
     dth = goal_pose[2] - pose[2]
@@ -47,27 +48,45 @@ def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pos
     tx = np.float32(ex * sg - ey * cg)
     tz = np.float32(ex * cg + ey * sg)
 
-    xg = Z * (s + ru * c) + tx
-    zg = Z * (c - ru * s) + tz
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.float32(1.0) / zg
-        du = (xg - ru * zg) * inv * np.float32(K.fx)
-        dv = rv * (Z - zg) * inv * np.float32(K.fy)
-    ug = u + du
-    vg = v + dv
-    ui = np.floor(ug + 0.5)
-    vi = np.floor(vg + 0.5)
-    valid = (zg > NEAR) & (Z < MAX_VALID_DEPTH) & (ui >= 0) & (ui < K.width) & (vi >= 0) & (vi < K.height)
-    flat = np.where(valid, vi * K.width + ui, 0).astype(np.intp)
+    # With r = (u - cx)/f the goal-frame coordinates are x_g = Z (s + r c) + tx, z_g = Z (c - r s) + tz,
+    # so du = f (x_g - r z_g) / z_g = f (Z s (1 + r^2) + tx - r tz) / z_g: per-column factors only.
+    # (For identical poses s = tx = tz = 0 and the offsets are exactly zero.)
+    r = ru[0]
+    col_b = c - r * s
+    col_a = s * (1 + r * r)
+    col_t = tx - r * tz
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        zg = Z * col_b
+        zg += tz
+        inv = np.float32(K.fx) / zg  # fx == fy for the square pinhole
+        du = Z * col_a
+        du += col_t
+        du *= inv
+        dv = Z * (1 - col_b)
+        dv -= tz
+        dv *= rv
+        dv *= inv
+        ug = du + u[0]
+        vg = dv + v
+    half = np.float32(0.5)
+    valid = zg > NEAR
+    valid &= Z < MAX_VALID_DEPTH
+    valid &= ug >= -half
+    valid &= ug < K.width - half
+    valid &= vg >= -half
+    valid &= vg < K.height - half
+    # nearest goal pixel (in range wherever valid; truncation == floor there)
+    ui = (ug + half).astype(np.int32)
+    vi = (vg + half).astype(np.int32)
+    flat = vi * K.width + ui
+    flat[~valid] = 0
     zg_seen = Zg_img.reshape(-1)[flat]
-    valid &= np.abs(zg_seen - zg) < DEPTH_TOLERANCE
-    out = np.empty((K.height, K.width, 3), dtype=np.float32)
-    np.multiply(du, valid, out=out[..., 0])
-    np.multiply(dv, valid, out=out[..., 1])
+    zg_seen -= zg
+    valid &= np.abs(zg_seen) < DEPTH_TOLERANCE
+    out = np.zeros((K.height, K.width, 3), dtype=np.float32)
+    np.copyto(out[..., 0], du, where=valid)
+    np.copyto(out[..., 1], dv, where=valid)
     out[..., 2] = valid
-    # NaN * False is NaN: scrub anything non-finite (zg == 0 exactly)
-    if not np.isfinite(out[..., :2]).all():
-        out[~np.isfinite(out)] = 0.0
     return out
 
 

@@ -167,7 +167,7 @@ class ServoNavEnv(gym.Env):
         action = int(action)
         new = step_pose(self.pose, action)
         self.steps += 1
-        if self.world.scene.segment_collides(self.pose, new, ROBOT_RADIUS):
+        if self.world.scene.segment_collides(self.pose, new, ROBOT_RADIUS, step=0.05):
             # the robot stops where it was; the episode ends as a failure with reward 0
             self.collided = True
             obs = self._observe()

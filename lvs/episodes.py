@@ -65,6 +65,9 @@ def sample_goal(scene: Scene, start, rng: np.random.Generator):
     goal = (gx, gy, wrap(th0 + rel))
     if scene.clearance_at(gx, gy) < POSE_CLEARANCE:
         return None, "goal_blocked"
+    # servoing, not path planning: the straight way to the goal must be open for the robot's body
+    if scene.segment_collides(start, goal, ROBOT_RADIUS + 0.02, step=0.05):
+        return None, "path_blocked"
     return goal, None
 
 

@@ -101,11 +101,19 @@ class Scene:
     def segment_collides(self, p0, p1, radius: float = ROBOT_RADIUS, step: float = 0.025) -> bool:
         """Sweep the disc from p0 to p1 (positions) and report any collision along the way."""
         n = max(1, int(math.ceil(math.hypot(p1[0] - p0[0], p1[1] - p0[1]) / step)))
-        for k in range(1, n + 1):
-            t = k / n
-            if self.collides(p0[0] + t * (p1[0] - p0[0]), p0[1] + t * (p1[1] - p0[1]), radius):
-                return True
-        return False
+        t = np.arange(1, n + 1) / n
+        x = p0[0] + t * (p1[0] - p0[0])
+        y = p0[1] + t * (p1[1] - p0[1])
+        nx, ny = self.labels.shape
+        i, j = np.floor(x / self.cell_size).astype(int), np.floor(y / self.cell_size).astype(int)
+        if (i < 0).any() or (j < 0).any() or (i >= nx).any() or (j >= ny).any() or (self.labels[i, j] < 0).any():
+            return True
+        o = self.obstacles
+        if not len(o):
+            return False
+        dx = np.maximum(np.maximum(o[None, :, 0] - x[:, None], 0.0), x[:, None] - o[None, :, 1])
+        dy = np.maximum(np.maximum(o[None, :, 2] - y[:, None], 0.0), y[:, None] - o[None, :, 3])
+        return bool((dx * dx + dy * dy < radius * radius).any())
 
     @cached_property
     def occupancy(self) -> np.ndarray:
