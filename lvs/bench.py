@@ -55,28 +55,30 @@ def bench_world(resolutions=(64, 128, 256), seconds: float = 2.0, scene_id: str 
 
 
 def bench_env(resolution: int = 128, seconds: float = 3.0, seed: int = 0) -> dict:
-    """Env step fps with a random forward-ish policy (resets excluded), beside the bare render fps of
-    the very same poses, interleaved step by step so machine noise hits both alike."""
+    """Env step fps with a random forward-ish policy (resets excluded), beside the bare render fps
+    (``World.render``: RGB + metric depth) of the very same poses, interleaved step by step so
+    machine noise hits both alike."""
     from lvs.env import ServoNavEnv
 
     env = ServoNavEnv(resolution=resolution)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    steps, step_s, render_s = 0, 0.0, 0.0
+    step_s, render_s = [], []
     t_end = time.perf_counter() + seconds
     while time.perf_counter() < t_end:
         t0 = time.perf_counter()
         _, _, term, trunc, info = env.step(int(rng.integers(2, 5)))
         t1 = time.perf_counter()
         env.world.render(info["pose"])
-        render_s += time.perf_counter() - t1
-        step_s += t1 - t0
-        steps += 1
+        render_s.append(time.perf_counter() - t1)
+        step_s.append(t1 - t0)
         if term or trunc:
             env.reset(seed=int(rng.integers(1 << 30)))
     env.close()
+    # medians: robust to the spikes other processes cause on a shared 2-core machine
+    step_med, render_med = float(np.median(step_s)), float(np.median(render_s))
     return {
-        f"env_step_fps_{resolution}": round(steps / step_s, 1),
-        f"env_render_fps_{resolution}": round(steps / render_s, 1),
-        f"env_step_over_render_{resolution}": round(render_s / step_s, 3),
+        f"env_step_fps_{resolution}": round(1.0 / step_med, 1),
+        f"env_render_fps_{resolution}": round(1.0 / render_med, 1),
+        f"env_step_over_render_{resolution}": round(render_med / step_med, 3),
     }

@@ -78,8 +78,9 @@ def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pos
     # nearest goal pixel (in range wherever valid; truncation == floor there)
     ui = (ug + half).astype(np.int32)
     vi = (vg + half).astype(np.int32)
-    flat = vi * K.width + ui
-    flat[~valid] = 0
+    flat = vi * K.width
+    flat += ui
+    flat *= valid
     zg_seen = Zg_img.reshape(-1)[flat]
     zg_seen -= zg
     valid &= np.abs(zg_seen) < DEPTH_TOLERANCE

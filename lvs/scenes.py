@@ -37,8 +37,8 @@ DEFAULT_TEST_COUNTS = {"textured": 2, "nontextured": 2, "corridor": 2}
 ROBOT_RADIUS = 0.18
 WALL_THICKNESS = 0.1
 OCC_RESOLUTION = 0.05  # metres per occupancy cell
-TEXELS_PER_M = 64
-MAX_TEXTURE = 512
+TEXTURE_PX = 256  # square texture tiles, repeated every TEXTURE_TILE_M metres
+TEXTURE_TILE_M = 4.0
 
 
 @dataclass(frozen=True)
@@ -331,15 +331,13 @@ def _wall_runs(lab: np.ndarray, doors: set) -> list[tuple[int, float, float, flo
     return runs
 
 
-def _texture(rng, split: str, textured: bool, w_m: float, h_m: float, color=None) -> TextureSpec:
+def _texture(rng, split: str, textured: bool, color=None) -> TextureSpec:
     color = color if color is not None else random_color(rng)
     if not textured:
         return TextureSpec("plain", "plain", 0, 1, 1, color)
     patterns = PATTERNS[split]
-    tw = int(min(MAX_TEXTURE, max(16, round(w_m * TEXELS_PER_M))))
-    th = int(min(MAX_TEXTURE, max(16, round(h_m * TEXELS_PER_M))))
     pat = patterns[int(rng.integers(len(patterns)))]
-    return TextureSpec(split, pat, int(rng.integers(2**31)), tw, th, color)
+    return TextureSpec(split, pat, int(rng.integers(2**31)), TEXTURE_PX, TEXTURE_PX, color)
 
 
 def _place_furniture(rng, lab, cs, doors, split, boxes_out):
@@ -381,8 +379,12 @@ def _place_furniture(rng, lab, cs, doors, split, boxes_out):
         if any(not (fp[1] + 0.7 < q[0] or q[1] + 0.7 < fp[0] or fp[3] + 0.7 < q[2] or q[3] + 0.7 < fp[2]) for q in placed):
             continue
         placed.append(fp)
-        tex = _texture(rng, split, True, max(sx, sy), hz)
+        tex = _texture(rng, split, True)
         boxes_out.append(Box((x, y, hz / 2), (sx / 2, sy / 2, hz / 2), "furniture", tex))
+
+
+def _jitter(rng, rgb, amount: float = 0.12):
+    return tuple(float(np.clip(c + rng.uniform(-amount, amount), 0.05, 0.95)) for c in rgb)
 
 
 def make_scene(family: str, index: int) -> Scene:
@@ -410,8 +412,10 @@ def make_scene(family: str, index: int) -> Scene:
     room_colors = {r: random_color(look) for r in np.unique(lab)}
     for axis, const, a, b, rooms in _wall_runs(lab, doors):
         length = (b - a) * cs
-        color = room_colors[max(rooms)] if family == "nontextured" else None
-        tex = _texture(look, split, textured, length, wall_h, color)
+        color = None
+        if family == "nontextured":  # plain walls: the room's colour, each wall a little different
+            color = _jitter(look, room_colors[max(rooms)])
+        tex = _texture(look, split, textured, color)
         if axis == 0:
             c = (const * cs, (a + b) / 2 * cs, wall_h / 2)
             half = (t, length / 2 + t, wall_h / 2)
@@ -421,7 +425,7 @@ def make_scene(family: str, index: int) -> Scene:
         boxes.append(Box(c, half, "wall", tex))
     floor_color = random_color(look, sat=(0.1, 0.5), val=(0.35, 0.75))
     boxes.append(Box((W / 2, H / 2, -0.01), (W / 2 + 0.2, H / 2 + 0.2, 0.01), "floor",
-                     _texture(look, split, textured, W, H, floor_color)))
+                     _texture(look, split, textured, floor_color)))
     ceil_color = random_color(look, sat=(0.0, 0.1), val=(0.85, 0.97))
     boxes.append(Box((W / 2, H / 2, wall_h + 0.01), (W / 2 + 0.2, H / 2 + 0.2, 0.01), "ceiling",
                      TextureSpec("plain", "plain", 0, 1, 1, ceil_color)))

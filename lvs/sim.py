@@ -14,7 +14,28 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pybullet as p
+
+def _quiet_import():
+    """Import pybullet without its 'pybullet build time' banner on stderr/stdout."""
+    import sys
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, devnull):
+            os.close(fd)
+    return pybullet
+
+
+p = _quiet_import()
 
 from lvs.camera import (
     CAMERA_HEIGHT,
@@ -27,10 +48,10 @@ from lvs.camera import (
     renderer_intrinsics,
     zbuffer_to_depth,
 )
-from lvs.scenes import Scene
+from lvs.scenes import TEXTURE_TILE_M, Box, Scene
 from lvs.textures import TextureSpec, make_texture
 
-LIGHT_DIRECTION = (0.4, 0.25, 1.0)
+LIGHT_DIRECTION = (0.6, 0.35, 0.7)  # oblique, so walls of different orientation differ in shade
 
 
 def cache_dir() -> Path:
@@ -51,6 +72,30 @@ def texture_file(spec: TextureSpec) -> Path:
         cv2.imwrite(tmp, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         os.replace(tmp, path)
     return path
+
+
+def _box_faces(box: Box):
+    """Visible faces of a box as (4 corners, normal, 4 uvs). UVs come from world coordinates, so the
+    texture tiles every ``TEXTURE_TILE_M`` metres and continues across neighbouring boxes; the
+    texture's top row is up (TinyRenderer's v runs bottom-up)."""
+    (cx, cy, cz), (hx, hy, hz) = box.center, box.half
+    x0, x1, y0, y1, z0, z1 = cx - hx, cx + hx, cy - hy, cy + hy, cz - hz, cz + hz
+    t = TEXTURE_TILE_M
+    faces = []
+    if box.kind in ("wall", "furniture"):
+        # (corner list bottom-left, bottom-right, top-right, top-left as seen from outside)
+        faces.append(([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)], (-1, 0, 0), (-y1, -y0)))
+        faces.append(([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0), (y0, y1)))
+        faces.append(([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], (0, -1, 0), (x0, x1)))
+        faces.append(([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)], (0, 1, 0), (-x1, -x0)))
+        for quad, n, (ua, ub) in faces:
+            yield quad, n, [(ua / t, z0 / t), (ub / t, z0 / t), (ub / t, z1 / t), (ua / t, z1 / t)]
+    if box.kind in ("floor", "furniture"):
+        quad = [(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)]
+        yield quad, (0, 0, 1), [(x0 / t, y0 / t), (x1 / t, y0 / t), (x1 / t, y1 / t), (x0 / t, y1 / t)]
+    if box.kind == "ceiling":
+        quad = [(x0, y1, z0), (x1, y1, z0), (x1, y0, z0), (x0, y0, z0)]
+        yield quad, (0, 0, -1), [(x0 / t, y1 / t), (x1 / t, y1 / t), (x1 / t, y0 / t), (x0 / t, y0 / t)]
 
 
 def _egl_available() -> bool:
@@ -88,19 +133,28 @@ class World:
         self._load(scene)
 
     def _load(self, scene: Scene) -> None:
+        """One static mesh body per look: the faces of every box sharing a texture (or plain colour)."""
         c = self.client
-        p.configureDebugVisualizer(p.COV_ENABLE_RENDERING, 0, physicsClientId=c)
-        textures: dict[str, int] = {}
+        groups: dict[str, tuple[TextureSpec, list]] = {}
         for box in scene.boxes:
-            plain = box.texture.pattern == "plain"
-            rgba = [*box.texture.base_rgb, 1.0] if plain else [1.0, 1.0, 1.0, 1.0]
-            vs = p.createVisualShape(p.GEOM_BOX, halfExtents=box.half, rgbaColor=rgba, physicsClientId=c)
-            body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, basePosition=box.center, physicsClientId=c)
+            groups.setdefault(box.texture.key, (box.texture, []))[1].append(box)
+        for spec, boxes in groups.values():
+            verts, idx, uvs, normals = [], [], [], []
+            for box in boxes:
+                for quad, n, uv in _box_faces(box):
+                    base = len(verts)
+                    verts.extend(quad)
+                    uvs.extend(uv)
+                    normals.extend([n] * 4)
+                    idx.extend([base, base + 1, base + 2, base, base + 2, base + 3])
+            plain = spec.pattern == "plain"
+            rgba = [*spec.base_rgb, 1.0] if plain else [1.0, 1.0, 1.0, 1.0]
+            vs = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, uvs=uvs, normals=normals,
+                                     rgbaColor=rgba, physicsClientId=c)
+            body = p.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, physicsClientId=c)
             if not plain:
-                key = box.texture.key
-                if key not in textures:
-                    textures[key] = p.loadTexture(str(texture_file(box.texture)), physicsClientId=c)
-                p.changeVisualShape(body, -1, textureUniqueId=textures[key], physicsClientId=c)
+                tex = p.loadTexture(str(texture_file(spec)), physicsClientId=c)
+                p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=c)
 
     def view_matrix(self, pose) -> list:
         x, y, th = pose
@@ -119,8 +173,8 @@ class World:
             self._proj,
             shadow=0,
             lightDirection=LIGHT_DIRECTION,
-            lightAmbientCoeff=0.65,
-            lightDiffuseCoeff=0.35,
+            lightAmbientCoeff=0.6,
+            lightDiffuseCoeff=0.45,
             lightSpecularCoeff=0.0,
             renderer=self._renderer,
             flags=p.ER_NO_SEGMENTATION_MASK,

@@ -1,0 +1,128 @@
+"""The ``lvs`` command line: thin Typer commands that parse options and hand off to one function.
+
+Errors in the user's input (``lvs.errors.UserError``, bad option values) become one line on stderr
+and exit code 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+try:  # typer >= 0.20 vendors click
+    from typer._click import exceptions as cx
+except ImportError:  # pragma: no cover
+    from click import exceptions as cx
+
+from lvs.errors import UserError
+
+app = typer.Typer(
+    name="lvs",
+    help="Learned visual servoing for navigation: PyBullet scenes, LeRobot datasets, supervised "
+    "pretraining, DQN finetuning and evaluation against classical IBVS.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+@app.command()
+def preview(
+    out: Annotated[Path, typer.Option(help="Folder for the PNGs (one per scene).")] = Path("docs/preview"),
+    scene: Annotated[
+        Optional[list[str]],
+        typer.Option(help="Scene id such as textured_0000 (repeatable). Default: the first train scene of each family."),
+    ] = None,
+    resolution: Annotated[int, typer.Option(help="Image size in pixels: 64, 128 or 256.")] = 128,
+    seed: Annotated[int, typer.Option(help="Seed of the sampled start/goal pairs.")] = 0,
+) -> None:
+    """Render scene previews (PNG): top-down occupancy map with sampled start/goal pairs, and the robot's RGB, depth, goal view and coloured correspondence map."""
+    from lvs.camera import check_resolution
+    from lvs.preview import preview as run
+    from lvs.scenes import FAMILIES, load_scene, scene_id
+
+    _user(check_resolution, resolution)
+    ids = scene or [scene_id(f, 0) for f in FAMILIES]
+    for sid in ids:
+        _user(load_scene, sid)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a folder for the preview PNGs")
+    for path in run(ids, out, resolution, seed):
+        typer.echo(str(path))
+
+
+@app.command()
+def scenes(
+    split: Annotated[str, typer.Option(help="train or test.")] = "train",
+) -> None:
+    """List the default scenes of a split with their family, size and object counts."""
+    from lvs.scenes import default_scene_ids, load_scene
+
+    for sid in _user(default_scene_ids, split):
+        s = load_scene(sid)
+        w, h = s.extent
+        kinds = [b.kind for b in s.boxes]
+        typer.echo(f"{sid}\t{s.family}\t{w:.1f} x {h:.1f} m\twalls={kinds.count('wall')}\tfurniture={kinds.count('furniture')}")
+
+
+@app.command()
+def benchmark(
+    seconds: Annotated[float, typer.Option(help="Seconds spent on each timed figure.")] = 2.0,
+    out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
+) -> None:
+    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps."""
+    from lvs.bench import bench_env, bench_world
+
+    res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
+    text = json.dumps(res, indent=2)
+    typer.echo(text)
+    if out is not None:
+        out.write_text(text + "\n")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
+) -> None:
+    """Run the pipeline at a small scale: scene previews, then the stages built so far."""
+    from lvs.preview import preview as run_preview
+    from lvs.scenes import FAMILIES, scene_id
+
+    typer.echo("[demo] scene previews")
+    for path in run_preview([scene_id(f, 0) for f in FAMILIES], out / "preview"):
+        typer.echo(f"  {path}")
+
+
+def _user(fn, *args, **kwargs):
+    """Call ``fn``; a ValueError it raises is the user's input being wrong."""
+    try:
+        return fn(*args, **kwargs)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+
+
+def main(argv: list[str] | None = None) -> None:
+    try:
+        app(args=argv, standalone_mode=False)
+    except UserError as e:
+        print(f"lvs: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except cx.NoArgsIsHelpError:
+        sys.exit(0)
+    except cx.UsageError as e:
+        hint = f" (see: lvs {e.ctx.info_name} --help)" if e.ctx is not None and e.ctx.parent is not None else " (see: lvs --help)"
+        print(f"lvs: error: {e.format_message()}{hint}", file=sys.stderr)
+        sys.exit(2)
+    except typer.Abort:
+        print("lvs: interrupted", file=sys.stderr)
+        sys.exit(130)
+    except typer.Exit as e:
+        sys.exit(e.exit_code)
+
+
+if __name__ == "__main__":
+    main()
