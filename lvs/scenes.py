@@ -195,12 +195,13 @@ def split_of(index: int) -> str:
 
 
 def default_scene_ids(split: str) -> list[str]:
-    """The default 16 train / 6 test scene ids."""
+    """The default 16 train / 6 test scene ids, families interleaved (so that any prefix of a
+    round-robin over them covers every family)."""
     if split not in ("train", "test"):
         raise ValueError(f"unknown split {split!r}; use 'train' or 'test'")
     counts = DEFAULT_TRAIN_COUNTS if split == "train" else DEFAULT_TEST_COUNTS
     base = 0 if split == "train" else TEST_INDEX_BASE
-    return [scene_id(f, base + i) for f in FAMILIES for i in range(counts[f])]
+    return [scene_id(f, base + i) for i in range(max(counts.values())) for f in FAMILIES if i < counts[f]]
 
 
 # ---------------------------------------------------------------------------- generation

@@ -85,6 +85,43 @@ def benchmark(
 
 
 @app.command()
+def datagen(
+    out: Annotated[
+        Optional[Path], typer.Option(help="Dataset folder. Default: datasets/{split}-{resolution}.")
+    ] = None,
+    split: Annotated[str, typer.Option(help="train or test: which scenes (disjoint sets) to use.")] = "train",
+    episodes: Annotated[int, typer.Option(help="Number of episodes to write.")] = 100,
+    seed: Annotated[int, typer.Option(help="Seed: the same seed gives the same episodes for any --workers.")] = 0,
+    resolution: Annotated[int, typer.Option(help="Image size in pixels: 64, 128 or 256.")] = 128,
+    workers: Annotated[int, typer.Option(help="Worker processes (one PyBullet client each).")] = 1,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a complete dataset at --out.")] = False,
+    shard_size: Annotated[int, typer.Option(help="Episodes per shard (the unit of resume and of parallel work).")] = 10,
+    max_steps: Annotated[int, typer.Option(help="Episode step limit.")] = 50,
+    scene: Annotated[
+        Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes.")
+    ] = None,
+) -> None:
+    """Sample start/goal pairs (overlap >= 1/256 of the image, oracle must succeed), roll out the oracle and write RGB, depth, correspondence, poses and oracle actions as a LeRobot dataset. Rerun the same command to resume after an interruption."""
+    from datagen.generate import DatagenConfig, run
+
+    cfg = DatagenConfig(
+        out=out or Path("datasets") / f"{split}-{resolution}",
+        split=split,
+        episodes=episodes,
+        seed=seed,
+        resolution=resolution,
+        workers=workers,
+        overwrite=overwrite,
+        shard_size=shard_size,
+        max_steps=max_steps,
+        scenes=list(scene or []),
+        argv=["lvs", *sys.argv[1:]] if sys.argv and sys.argv[0].endswith("lvs") else [],
+    )
+    path = run(cfg)
+    typer.echo(str(path))
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
 ) -> None:

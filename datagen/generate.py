@@ -1,0 +1,436 @@
+"""``lvs datagen``: start/goal pairs with overlap checks, oracle rollouts, LeRobot datasets on disk.
+
+Design (deterministic and resumable):
+
+- episode ``i`` draws all its randomness from ``SeedSequence([seed, split, i])`` and its scene is
+  ``scenes[i % len(scenes)]``, so it is the same whatever the number of workers;
+- episodes are cut into shards of ``shard_size``; each shard is a separately finalized LeRobot dataset,
+  written under a temporary name in the work folder ``.{DIR}.lvs-work`` beside DIR and renamed when
+  complete (a killed run leaves at most partial ``*.tmp`` shards, which are redone);
+- when every shard is there, LeRobot's ``aggregate_datasets`` merges them in order into DIR and
+  ``meta/lvs.json`` plus a dataset card are written; only then is an older DIR (``--overwrite``) replaced.
+
+Workers are processes with one PyBullet client each.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import multiprocessing as mp
+import os
+import queue
+import shutil
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lvs import __version__
+from lvs import features as F
+from lvs.camera import CAMERA_HEIGHT, check_resolution
+from lvs.errors import UserError
+from lvs.geometry import ACTIONS, DEFAULT_MAX_STEPS, d_polar, range_class
+from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
+
+SPLIT_CODES = {"train": 0, "test": 1}
+GENERATOR = "lvs.datagen"
+MAX_PAIR_TRIES = 200
+
+
+@dataclass
+class DatagenConfig:
+    out: Path
+    split: str
+    episodes: int
+    seed: int = 0
+    resolution: int = 128
+    workers: int = 1
+    overwrite: bool = False
+    shard_size: int = 10
+    max_steps: int = DEFAULT_MAX_STEPS
+    scenes: list[str] = field(default_factory=list)
+    argv: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        self.out = Path(self.out)
+        if self.split not in SPLIT_CODES:
+            raise UserError(f"unknown split {self.split!r}; use --split train or --split test")
+        if self.episodes <= 0:
+            raise UserError(f"--episodes must be a positive number of episodes, got {self.episodes}")
+        try:
+            check_resolution(self.resolution)
+        except ValueError as e:
+            raise UserError(f"--resolution: {e}") from None
+        if self.workers < 1:
+            raise UserError(f"--workers must be >= 1, got {self.workers}")
+        if self.shard_size < 1:
+            raise UserError(f"--shard-size must be >= 1, got {self.shard_size}")
+        if not self.scenes:
+            self.scenes = default_scene_ids(self.split)
+        for sid in self.scenes:
+            try:
+                s = load_scene(sid)
+            except ValueError as e:
+                raise UserError(str(e)) from None
+            if s.split != self.split:
+                raise UserError(f"scene {sid} belongs to the {s.split} split, not {self.split}")
+
+    def identity(self) -> dict:
+        """What defines the data: two runs with the same identity write the same episodes."""
+        return {
+            "split": self.split,
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "resolution": self.resolution,
+            "shard_size": self.shard_size,
+            "max_steps": self.max_steps,
+            "scenes": list(self.scenes),
+            "version": __version__,
+        }
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.episodes / self.shard_size)
+
+    def shard_range(self, k: int) -> range:
+        return range(k * self.shard_size, min(self.episodes, (k + 1) * self.shard_size))
+
+    @property
+    def work(self) -> Path:
+        return self.out.parent / f".{self.out.name}.lvs-work"
+
+
+def episode_rng(seed: int, split: str, index: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_CODES[split], int(index)]))
+
+
+# --------------------------------------------------------------------------- one episode
+
+
+def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
+    """Sample episode ``index`` (overlap and oracle checks) and return (episode, frames, rejections)."""
+    from lvs.rollout import run_episode
+
+    rng = episode_rng(cfg.seed, cfg.split, index)
+    scene = cfg.scenes[index % len(cfg.scenes)]
+    before = Counter(env.rejections)
+    rejections: Counter = Counter()
+    for _ in range(MAX_PAIR_TRIES):
+        ep = env.sample_episode(rng, scene=scene)
+        frames: list[dict] = []
+
+        def on_step(obs, info, action, reward, terminated, truncated, next_info, controller):
+            frames.append(
+                {
+                    F.RGB: obs["rgb"],
+                    F.GOAL_RGB: obs["goal_rgb"],
+                    F.DEPTH: obs["depth"][..., None],
+                    F.GOAL_DEPTH: obs["goal_depth"][..., None],
+                    F.CORRESPONDENCE: obs["correspondence"].astype(np.float16),
+                    F.STATE: np.asarray(info["pose"], dtype=np.float32),
+                    F.GOAL_POSE: np.asarray(info["goal"], dtype=np.float32),
+                    F.ORACLE_VALUES: np.asarray(controller.values, dtype=np.float32).copy(),
+                    F.ACTION: np.array([action], dtype=np.int64),
+                    F.REWARD: np.array([reward], dtype=np.float32),
+                    F.DONE: np.array([terminated or truncated], dtype=bool),
+                    F.SUCCESS: np.array([next_info["success"]], dtype=bool),
+                }
+            )
+
+        rec = run_episode(env, oracle, ep, on_step)
+        if rec.success:
+            break
+        rejections["oracle_collision" if rec.collision else "oracle_timeout"] += 1
+    else:
+        raise RuntimeError(f"episode {index}: no pair the oracle solves in {MAX_PAIR_TRIES} tries on {scene}")
+    after = Counter(env.rejections)
+    rejections.update({k: after[k] - before.get(k, 0) for k in after if k != "accepted"})
+    rejections = Counter({k: v for k, v in rejections.items() if v})
+    ep.oracle_steps = rec.steps
+    ep.range = range_class(rec.steps)
+    ep.d_init = d_polar(ep.start_pose, ep.goal_pose)
+    return ep, frames, rejections
+
+
+# --------------------------------------------------------------------------- shards
+
+
+def _shard_name(k: int) -> str:
+    return f"shard-{k:05d}"
+
+
+def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
+    """Write shard ``k`` as its own finalized LeRobot dataset, atomically renamed when complete."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lvs.controllers import Oracle
+    from lvs.env import ServoNavEnv
+
+    final = cfg.work / _shard_name(k)
+    tmp = cfg.work / (_shard_name(k) + ".tmp")
+    if final.exists():
+        return
+    shutil.rmtree(tmp, ignore_errors=True)
+    env = _worker_env(cfg)
+    oracle = Oracle()
+    ds = LeRobotDataset.create(
+        repo_id=f"lvs/{cfg.split}-{_shard_name(k)}",
+        fps=F.FPS,
+        features=F.dataset_features(cfg.resolution),
+        root=tmp,
+        robot_type="lvs-disc",
+        use_videos=False,
+        video_backend=F.VIDEO_BACKEND,
+    )
+    episodes, rejections = [], Counter()
+    for i in cfg.shard_range(k):
+        ep, frames, rej = generate_episode(env, oracle, cfg, i)
+        for fr in frames:
+            ds.add_frame({**fr, "task": F.TASK})
+        ds.save_episode()
+        episodes.append({"episode_index": i, **ep.to_dict()})
+        rejections.update(rej)
+        if report is not None:
+            report(len(frames), dict(rej))
+    ds.finalize()
+    (tmp / "meta" / "lvs_shard.json").write_text(json.dumps({"episodes": episodes, "rejections": rejections}))
+    os.replace(tmp, final)
+
+
+_ENV = None
+_QUEUE = None
+
+
+def _worker_env(cfg: DatagenConfig):
+    global _ENV
+    from lvs.env import ServoNavEnv
+
+    if _ENV is None or _ENV.resolution != cfg.resolution:
+        _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps)
+    return _ENV
+
+
+def _die_with_parent() -> None:
+    """Linux: a worker gets SIGKILL when the parent dies, so a killed run leaves no orphan writers."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except Exception:  # pragma: no cover - not Linux
+        pass
+
+
+def _init_worker(q) -> None:
+    global _QUEUE
+    _die_with_parent()
+    _quiet_libraries()
+    _QUEUE = q
+
+
+def _pool_task(args) -> int:
+    cfg_dict, k = args
+    cfg = DatagenConfig(**cfg_dict)
+    write_shard(cfg, k, report=lambda n, rej: _QUEUE.put((n, rej)))
+    return k
+
+
+# --------------------------------------------------------------------------- run
+
+
+def _is_lvs_dataset(d: Path) -> bool:
+    try:
+        return json.loads((d / "meta" / "lvs.json").read_text()).get("generator", {}).get("name") == GENERATOR
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def check_out(cfg: DatagenConfig) -> str:
+    """Refuse outputs we must not touch; return 'new', 'resume' or 'overwrite'."""
+    out = cfg.out
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a folder path for the dataset")
+    if out.is_dir() and any(out.iterdir()):
+        if not _is_lvs_dataset(out):
+            raise UserError(
+                f"--out {out} already holds other files (not an lvs dataset); choose a new or empty folder"
+            )
+        meta = json.loads((out / "meta" / "lvs.json").read_text())
+        same = meta.get("generator", {}).get("identity") == cfg.identity()
+        if not cfg.overwrite:
+            what = "this dataset" if same else "an lvs dataset made with other arguments"
+            raise UserError(f"--out {out} already holds {what} (complete); pass --overwrite to replace it")
+        return "overwrite"
+    return "new"
+
+
+def _prepare_work(cfg: DatagenConfig):
+    work = cfg.work
+    work.mkdir(parents=True, exist_ok=True)
+    lock = open(work / "lock", "w")
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        raise UserError(f"another lvs datagen is writing {cfg.out} (lock {work / 'lock'}); wait for it to finish") from None
+    cfg_file = work / "config.json"
+    if cfg_file.exists():
+        old = json.loads(cfg_file.read_text())
+        if old != cfg.identity():
+            if not cfg.overwrite:
+                lock.close()
+                raise UserError(
+                    f"{work} holds a partial run of {cfg.out} with other arguments; rerun with the same "
+                    "arguments to resume it, or pass --overwrite to start over"
+                )
+            for p in work.iterdir():
+                if p.name != "lock":
+                    shutil.rmtree(p) if p.is_dir() else p.unlink()
+    cfg_file.write_text(json.dumps(cfg.identity(), indent=1))
+    return lock
+
+
+def _progress(cfg: DatagenConfig, done_eps: int):
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.episodes, initial=done_eps, desc=f"datagen {cfg.split}", unit="ep", file=sys.stderr,
+                dynamic_ncols=True, disable=False)
+
+
+def _quiet_libraries() -> None:
+    """LeRobot and HF datasets print a progress bar per episode and per merge step; keep only ours."""
+    import logging
+
+    os.environ["TQDM_DISABLE"] = "1"  # read by tqdm bars we don't create (ours passes disable=False)
+    logging.getLogger().setLevel(logging.WARNING)
+    try:
+        import datasets
+
+        datasets.disable_progress_bars()
+    except Exception:  # pragma: no cover
+        pass
+
+
+def run(cfg: DatagenConfig) -> Path:
+    _quiet_libraries()
+    mode = check_out(cfg)
+    lock = _prepare_work(cfg)
+    try:
+        pending = [k for k in range(cfg.n_shards) if not (cfg.work / _shard_name(k)).exists()]
+        done_eps = cfg.episodes - sum(len(cfg.shard_range(k)) for k in pending)
+        bar = _progress(cfg, done_eps)
+        stats = {"frames": 0, "rej": Counter(), "eps": 0, "t0": time.perf_counter()}
+
+        def report(n_frames, rej):
+            stats["frames"] += n_frames
+            stats["eps"] += 1
+            stats["rej"].update(rej)
+            dt = max(time.perf_counter() - stats["t0"], 1e-9)
+            tried = stats["eps"] + sum(stats["rej"].values())
+            bar.update(1)
+            bar.set_postfix(fps=f"{stats['frames'] / dt:.0f}", rejected=f"{sum(stats['rej'].values()) / tried:.0%}")
+
+        if pending:
+            if cfg.workers == 1 or len(pending) == 1:
+                for k in pending:
+                    write_shard(cfg, k, report)
+            else:
+                _run_pool(cfg, pending, report)
+        bar.close()
+        return _merge(cfg, mode)
+    finally:
+        lock.close()
+
+
+def _run_pool(cfg: DatagenConfig, pending: list[int], report) -> None:
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    cfg_dict = {k: v for k, v in asdict(cfg).items()}
+    cfg_dict["out"] = str(cfg.out)
+    pool = ctx.Pool(min(cfg.workers, len(pending)), initializer=_init_worker, initargs=(q,))
+    try:
+        res = pool.map_async(_pool_task, [(cfg_dict, k) for k in pending], chunksize=1)
+        while True:
+            try:
+                report(*q.get(timeout=0.2))
+            except queue.Empty:
+                if res.ready():
+                    break
+        while not q.empty():
+            report(*q.get())
+        res.get()  # re-raises a worker's exception
+        pool.close()
+    except BaseException:
+        pool.terminate()
+        raise
+    finally:
+        pool.join()
+    q.close()
+    q.join_thread()
+
+
+def _merge(cfg: DatagenConfig, mode: str) -> Path:
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from datagen.card import write_card
+
+    shards = [cfg.work / _shard_name(k) for k in range(cfg.n_shards)]
+    merged = cfg.work / "merged"
+    shutil.rmtree(merged, ignore_errors=True)
+    aggregate_datasets(
+        repo_ids=[f"lvs/{cfg.split}-{s.name}" for s in shards],
+        aggr_repo_id=f"lvs/{cfg.out.name}",
+        roots=shards,
+        aggr_root=merged,
+        # one parquet file per shard: packing would pd.concat the H x W x 3 correspondence column,
+        # which pandas cannot do for the Array3D extension dtype
+        concatenate_data=False,
+    )
+    episodes, rejections = [], Counter()
+    for s in shards:
+        meta = json.loads((s / "meta" / "lvs_shard.json").read_text())
+        episodes.extend(meta["episodes"])
+        rejections.update(meta["rejections"])
+    from lvs.camera import renderer_intrinsics
+
+    lvs_meta = {
+        "intrinsics": renderer_intrinsics(cfg.resolution).to_dict(),
+        "camera_height": CAMERA_HEIGHT,
+        "robot_radius": ROBOT_RADIUS,
+        "actions": ACTIONS,
+        "split": cfg.split,
+        "seed": cfg.seed,
+        "scenes": list(cfg.scenes),
+        "max_steps": cfg.max_steps,
+        "resolution": cfg.resolution,
+        "correspondence_dtype": F.CORRESPONDENCE_DTYPE,
+        "generator": {
+            "name": GENERATOR,
+            "version": __version__,
+            "arguments": cfg.argv or _default_argv(cfg),
+            "identity": cfg.identity(),
+        },
+        "rejections": dict(rejections),
+        "episodes": episodes,
+    }
+    (merged / "meta" / "lvs.json").write_text(json.dumps(lvs_meta, indent=1))
+    write_card(merged, lvs_meta)
+    out = cfg.out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    old = cfg.work / "old"
+    if out.exists():
+        if mode == "overwrite" or not any(out.iterdir()):
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(out, old)
+    os.replace(merged, out)
+    shutil.rmtree(cfg.work, ignore_errors=True)
+    return out
+
+
+def _default_argv(cfg: DatagenConfig) -> list[str]:
+    return ["lvs", "datagen", "--out", str(cfg.out), "--split", cfg.split, "--episodes", str(cfg.episodes),
+            "--seed", str(cfg.seed), "--resolution", str(cfg.resolution)]

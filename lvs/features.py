@@ -1,0 +1,43 @@
+"""Dataset feature keys and the LeRobot feature spec of an lvs dataset (CONTRACTS §3)."""
+
+from __future__ import annotations
+
+RGB = "observation.images.rgb"
+GOAL_RGB = "observation.images.goal_rgb"
+DEPTH = "observation.images.depth"
+GOAL_DEPTH = "observation.images.goal_depth"
+CORRESPONDENCE = "observation.correspondence"
+STATE = "observation.state"
+GOAL_POSE = "observation.goal_pose"
+ORACLE_VALUES = "observation.oracle_values"
+ACTION = "action"
+REWARD = "next.reward"
+DONE = "next.done"
+SUCCESS = "next.success"
+
+TASK = "drive until the camera sees the goal view"
+FPS = 10
+VIDEO_BACKEND = "pyav"  # torchcodec cannot load without a system FFmpeg; choose PyAV explicitly
+CORRESPONDENCE_DTYPE = "float16"
+
+
+def dataset_features(resolution: int) -> dict:
+    """LeRobot ``features`` for images stored as (lossless) image files: PNG RGB, TIFF float depth."""
+    n = int(resolution)
+    hwc = ["height", "width", "channels"]
+    img = {"dtype": "image", "shape": (n, n, 3), "names": hwc}
+    dep = {"dtype": "image", "shape": (n, n, 1), "names": hwc, "info": {"is_depth_map": True}}
+    return {
+        RGB: dict(img),
+        GOAL_RGB: dict(img),
+        DEPTH: {**dep, "info": dict(dep["info"])},
+        GOAL_DEPTH: {**dep, "info": dict(dep["info"])},
+        CORRESPONDENCE: {"dtype": CORRESPONDENCE_DTYPE, "shape": (n, n, 3), "names": ["height", "width", "du_dv_valid"]},
+        STATE: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "theta"]},
+        GOAL_POSE: {"dtype": "float32", "shape": (3,), "names": ["x", "y", "theta"]},
+        ORACLE_VALUES: {"dtype": "float32", "shape": (7,), "names": [f"a{i}" for i in range(7)]},
+        ACTION: {"dtype": "int64", "shape": (1,), "names": ["action_index"]},
+        REWARD: {"dtype": "float32", "shape": (1,), "names": None},
+        DONE: {"dtype": "bool", "shape": (1,), "names": None},
+        SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
+    }
