@@ -188,17 +188,27 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
         video_backend=F.VIDEO_BACKEND,
     )
     episodes, rejections = [], Counter()
+    timing = {"start": time.time(), "simulate_s": 0.0, "write_s": 0.0, "frames": 0}
     for i in cfg.shard_range(k):
+        t0 = time.perf_counter()
         ep, frames, rej = generate_episode(env, oracle, cfg, i)
+        t1 = time.perf_counter()
         for fr in frames:
             ds.add_frame({**fr, "task": F.TASK})
         ds.save_episode()
+        timing["simulate_s"] += t1 - t0
+        timing["write_s"] += time.perf_counter() - t1
+        timing["frames"] += len(frames)
         episodes.append({"episode_index": i, **ep.to_dict()})
         rejections.update(rej)
         if report is not None:
             report(len(frames), dict(rej))
+    t1 = time.perf_counter()
     ds.finalize()
-    (tmp / "meta" / "lvs_shard.json").write_text(json.dumps({"episodes": episodes, "rejections": rejections}))
+    timing["write_s"] += time.perf_counter() - t1
+    timing["end"] = time.time()
+    shard_meta = {"episodes": episodes, "rejections": rejections, "timing": timing}
+    (tmp / "meta" / "lvs_shard.json").write_text(json.dumps(shard_meta))
     os.replace(tmp, final)
 
 
@@ -381,6 +391,7 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
     shards = [cfg.work / _shard_name(k) for k in range(cfg.n_shards)]
     merged = cfg.work / "merged"
     shutil.rmtree(merged, ignore_errors=True)
+    t_merge = time.perf_counter()
     aggregate_datasets(
         repo_ids=[f"lvs/{cfg.split}-{s.name}" for s in shards],
         aggr_repo_id=f"lvs/{cfg.out.name}",
@@ -390,11 +401,12 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
         # which pandas cannot do for the Array3D extension dtype
         concatenate_data=False,
     )
-    episodes, rejections = [], Counter()
+    episodes, rejections, timings = [], Counter(), []
     for s in shards:
         meta = json.loads((s / "meta" / "lvs_shard.json").read_text())
         episodes.extend(meta["episodes"])
         rejections.update(meta["rejections"])
+        timings.append(meta.get("timing", {}))
     from lvs.camera import renderer_intrinsics
 
     lvs_meta = {
@@ -415,6 +427,8 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
             "identity": cfg.identity(),
         },
         "rejections": dict(rejections),
+        "merge_s": round(time.perf_counter() - t_merge, 2),
+        "shard_timings": timings,
         "episodes": episodes,
     }
     (merged / "meta" / "lvs.json").write_text(json.dumps(lvs_meta, indent=1))

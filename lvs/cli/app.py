@@ -72,12 +72,19 @@ def scenes(
 @app.command()
 def benchmark(
     seconds: Annotated[float, typer.Option(help="Seconds spent on each timed figure.")] = 2.0,
+    datagen_episodes: Annotated[
+        int, typer.Option(help="Episodes of the one-worker datagen run (twice as many with 2 workers); 0 skips it.")
+    ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
 ) -> None:
-    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps."""
+    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame."""
     from lvs.bench import bench_env, bench_world
 
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
+    if datagen_episodes > 0:
+        from datagen.bench import bench_datagen
+
+        res["datagen"] = bench_datagen(episodes=datagen_episodes)
     text = json.dumps(res, indent=2)
     typer.echo(text)
     if out is not None:
@@ -125,13 +132,23 @@ def datagen(
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, then the stages built so far."""
+    """Run the pipeline at a small scale: scene previews, then train and test datasets (the stages built so far). Rerunning reuses what is there."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
+
+    from datagen.generate import DatagenConfig, run as run_datagen
 
     typer.echo("[demo] scene previews")
     for path in run_preview([scene_id(f, 0) for f in FAMILIES], out / "preview"):
         typer.echo(f"  {path}")
+    for split, n in (("train", 32), ("test", 12)):
+        typer.echo(f"[demo] datagen {split}: {n} episodes at 128x128")
+        ds = out / f"{split}-128"
+        if (ds / "meta" / "lvs.json").exists():
+            typer.echo(f"  {ds} (already there)")
+            continue
+        run_datagen(DatagenConfig(out=ds, split=split, episodes=n, seed=0, workers=2, shard_size=8))
+        typer.echo(f"  {ds} (card: {ds / 'README.md'})")
 
 
 def _user(fn, *args, **kwargs):
