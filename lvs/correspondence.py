@@ -75,9 +75,10 @@ def correspondence_map(depth: np.ndarray, pose, goal_depth: np.ndarray, goal_pos
     valid &= ug < K.width - half
     valid &= vg >= -half
     valid &= vg < K.height - half
-    # nearest goal pixel (in range wherever valid; truncation == floor there)
-    ui = (ug + half).astype(np.int32)
-    vi = (vg + half).astype(np.int32)
+    # nearest goal pixel (in range wherever valid; truncation == floor there; NaN/inf where invalid)
+    with np.errstate(invalid="ignore"):
+        ui = (ug + half).astype(np.int32)
+        vi = (vg + half).astype(np.int32)
     flat = vi * K.width
     flat += ui
     flat *= valid

@@ -12,3 +12,14 @@ def textured_scene():
     from lvs.scenes import make_scene
 
     return make_scene("textured", 0)
+
+
+@pytest.fixture(scope="session")
+def tiny_datasets(tmp_path_factory):
+    """A small real train (6 episodes) and test (3 episodes) dataset at 64x64, made in-process."""
+    from datagen.generate import DatagenConfig, run
+
+    root = tmp_path_factory.mktemp("tiny")
+    train = run(DatagenConfig(out=root / "train", split="train", episodes=6, seed=1, resolution=64, shard_size=3))
+    test = run(DatagenConfig(out=root / "test", split="test", episodes=3, seed=1, resolution=64, shard_size=3))
+    return train, test

@@ -129,6 +129,37 @@ def datagen(
 
 
 @app.command()
+def pretrain(
+    dataset: Annotated[Path, typer.Option(help="Training dataset (an `lvs datagen` output).")],
+    model: Annotated[str, typer.Option(help="lvs, inverse-dynamics, siamese or locomotion.")] = "lvs",
+    out: Annotated[Optional[Path], typer.Option(help="Run folder. Default: runs/pretrain-{model}.")] = None,
+    steps: Annotated[int, typer.Option(help="Optimizer steps (a rerun with more steps extends the run).")] = 1500,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 128,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    val: Annotated[Optional[Path], typer.Option(help="Held-out dataset for validation accuracy (the test split).")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Seed of initialisation and batch sampling.")] = 0,
+    smooth: Annotated[int, typer.Option(help="lvs: averaging filter size on the correspondence map (0 = off).")] = 0,
+    valid_mask: Annotated[bool, typer.Option(help="lvs: feed the correspondence valid mask as a third channel.")] = True,
+    eval_every: Annotated[int, typer.Option(help="Steps between validation passes.")] = 250,
+    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 250,
+) -> None:
+    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB. Rerun the same command to resume after an interruption."""
+    from train.pretrain import Diverged, PretrainConfig, run
+
+    cfg = PretrainConfig(
+        dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
+        batch_size=batch_size, lr=lr, val=val, device=device, seed=seed, smooth=smooth,
+        use_valid_mask=valid_mask, eval_every=eval_every, checkpoint_every=checkpoint_every,
+    )
+    try:
+        typer.echo(str(run(cfg)))
+    except Diverged as e:
+        print(f"lvs: stopped: {e}", file=sys.stderr)
+        raise typer.Exit(3) from None
+
+
+@app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
 ) -> None:
@@ -161,7 +192,9 @@ def _user(fn, *args, **kwargs):
 
 def main(argv: list[str] | None = None) -> None:
     try:
-        app(args=argv, standalone_mode=False)
+        rc = app(args=argv, standalone_mode=False)  # returns the code of a typer.Exit in this mode
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
     except UserError as e:
         print(f"lvs: error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -1,0 +1,137 @@
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from train.data import TrainData, model_inputs
+from train.models import MAP_SIZE, MODEL_NAMES, ModelConfig, Perception, build_model, load_model, save_model
+from train.pretrain import PretrainConfig, run
+
+
+@pytest.mark.parametrize("res,pools", [(256, 3), (128, 2), (64, 1)])
+def test_perception_gives_16x16_map(res, pools):
+    p = Perception(3, res)
+    assert sum(isinstance(m, torch.nn.MaxPool2d) for m in p.net) == pools
+    assert p.net(torch.zeros(2, 3, res, res)).shape == (2, 1, MAP_SIZE, MAP_SIZE)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_overfits_a_fixed_batch_and_reloads_bit_identical(tiny_datasets, tmp_path, name):
+    train, _ = tiny_datasets
+    data = TrainData.load(train)
+    cfg = ModelConfig(name=name, resolution=data.resolution)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    idx = data.indices(name)[:32]
+    x = model_inputs(data, idx, cfg)
+    y = torch.from_numpy(data.action[idx])
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = torch.nn.functional.cross_entropy(model(*x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses[::8]
+    model.eval()
+    save_model(model, tmp_path / "m")
+    again = load_model(tmp_path / "m")
+    with torch.no_grad():
+        assert torch.equal(model(*x), again(*x))
+    assert again.cfg == cfg
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_pretrain_run_writes_the_run_directory(tiny_datasets, tmp_path, name):
+    train, test = tiny_datasets
+    out = run(PretrainConfig(dataset=train, val=test, model=name, out=tmp_path / name, steps=6, batch_size=16,
+                             eval_every=3, checkpoint_every=3))
+    assert (out / "model.safetensors").exists() and (out / "config.json").exists()
+    lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any("val_accuracy" in l for l in lines) and any("loss" in l for l in lines)
+    assert (out / "checkpoints" / "step-0000006").exists()
+    assert list((out / "tb").iterdir())
+    m = load_model(out)
+    assert m.cfg.name == name
+
+
+def _lvs(*args):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, timeout=600)
+
+
+def test_resume_after_kill_continues_from_last_checkpoint(tiny_datasets, tmp_path):
+    train, _ = tiny_datasets
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "lvs.cli.app", "pretrain", "--dataset", str(train), "--out", str(out),
+            "--steps", "60", "--batch-size", "16", "--checkpoint-every", "10"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (out / "checkpoints" / "step-0000020").exists():
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = sorted(p.name for p in (out / "checkpoints").glob("step-*[0-9]"))
+    assert done, "no checkpoint before the kill"
+    last = int(done[-1].split("-")[1])
+    assert last < 60
+    n_before = len((out / "metrics.jsonl").read_text().splitlines())
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    resumed = [l["step"] for l in lines[n_before:]]
+    assert resumed[0] == last + 10  # logging every 10 steps: the first new line is right after the checkpoint
+    assert resumed[-1] == 60
+    assert json.loads((out / "checkpoints" / "step-0000060" / "state.json").read_text())["step"] == 60
+
+
+def _one_line_exit2(r, needle):
+    assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
+    lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    return lines[0]
+
+
+def test_bad_inputs(tiny_datasets, tmp_path):
+    train, test = tiny_datasets
+    _one_line_exit2(_lvs("pretrain", "--dataset", tmp_path / "nope", "--out", tmp_path / "r1"), "does not exist")
+    foreign = tmp_path / "foreign"
+    (foreign / "meta").mkdir(parents=True)
+    (foreign / "meta" / "info.json").write_text("{}")
+    _one_line_exit2(_lvs("pretrain", "--dataset", foreign, "--out", tmp_path / "r2"), "not an lvs dataset")
+    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--model", "resnet", "--out", tmp_path / "r3"), "--model")
+    # resolution mismatch between train and val
+    meta_path = test / "meta" / "lvs.json"
+    other = tmp_path / "test256"
+    shutil.copytree(test, other)
+    m = json.loads(meta_path.read_text())
+    m["resolution"] = 256
+    (other / "meta" / "lvs.json").write_text(json.dumps(m))
+    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--val", other, "--out", tmp_path / "r4"), "resolution")
+    # corrupt checkpoint
+    out = tmp_path / "r5"
+    r = _lvs("pretrain", "--dataset", train, "--out", out, "--steps", "4", "--batch-size", "8", "--checkpoint-every", "2")
+    assert r.returncode == 0, r.stderr[-1000:]
+    (out / "checkpoints" / "step-0000004" / "model.safetensors").write_bytes(b"garbage")
+    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--out", out, "--steps", "8", "--batch-size", "8",
+                         "--checkpoint-every", "2"), "corrupt")
+
+
+def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tiny_datasets, tmp_path):
+    train, _ = tiny_datasets
+    out = tmp_path / "nan"
+    r = _lvs("pretrain", "--dataset", train, "--out", out, "--steps", "50", "--batch-size", "8",
+             "--checkpoint-every", "1", "--lr", "1e30")
+    assert r.returncode == 3, r.stderr[-1000:]
+    assert "Traceback" not in r.stderr and "kept the checkpoint" in r.stderr
+    cks = sorted((out / "checkpoints").glob("step-*[0-9]"))
+    assert cks
+    m = load_model(cks[-1])
+    assert all(torch.isfinite(p).all() for p in m.parameters())

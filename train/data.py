@@ -1,0 +1,200 @@
+"""Training data: decode an lvs dataset once into an h5py cache, then serve batches from RAM.
+
+LeRobot's per-index reading decodes one frame at a time (tens of frames/s here), far below what
+training consumes. The cache reads the parquet files directly (PNG bytes decoded with OpenCV, the
+correspondence map straight from its float16 column), stores one goal image per episode, and is
+keyed by the dataset's metadata and file sizes, so it is reused across runs and rebuilt when the
+dataset changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from lvs import features as F
+from lvs.correspondence import smooth as smooth_map
+from lvs.errors import UserError
+from lvs.sim import cache_dir
+
+CACHE_VERSION = 1
+
+
+def dataset_meta(root: Path) -> dict:
+    """``meta/lvs.json`` of an lvs dataset, or a UserError naming what is wrong."""
+    root = Path(root)
+    if not root.exists():
+        raise UserError(f"dataset {root} does not exist; make one with `lvs datagen --out {root}`")
+    try:
+        meta = json.loads((root / "meta" / "lvs.json").read_text())
+        json.loads((root / "meta" / "info.json").read_text())
+    except (OSError, ValueError):
+        raise UserError(f"{root} is not an lvs dataset (no meta/lvs.json + meta/info.json); point at a `lvs datagen` output") from None
+    if meta.get("generator", {}).get("name") != "lvs.datagen":
+        raise UserError(f"{root} was not written by lvs datagen; point at a `lvs datagen` output")
+    return meta
+
+
+def _cache_key(root: Path) -> str:
+    h = hashlib.sha1(f"v{CACHE_VERSION}".encode())
+    for rel in ("meta/info.json", "meta/lvs.json"):
+        h.update((root / rel).read_bytes())
+    for f in sorted((root / "data").rglob("*.parquet")):
+        st = f.stat()
+        h.update(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}".encode())
+    return h.hexdigest()[:20]
+
+
+def _decode_png_column(col) -> np.ndarray:
+    out = []
+    for item in col.to_pylist():
+        img = cv2.imdecode(np.frombuffer(item["bytes"], np.uint8), cv2.IMREAD_COLOR)
+        out.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    return np.stack(out)
+
+
+def _decode_corr_column(col, res: int) -> np.ndarray:
+    arr = col.combine_chunks()
+    if hasattr(arr, "storage"):  # HF datasets' Array3D extension type
+        arr = arr.storage
+    flat = arr.flatten().flatten().flatten().to_numpy(zero_copy_only=False)
+    return flat.astype(np.float16, copy=False).reshape(-1, res, res, 3)
+
+
+def build_cache(root: Path) -> Path:
+    """Decode ``root`` into ``$LVS_CACHE/train-cache/<key>.h5`` (atomic; reused when up to date)."""
+    import h5py
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    meta = dataset_meta(root)
+    res = int(meta["resolution"])
+    path = cache_dir() / "train-cache" / f"{root.name}-{_cache_key(root)}.h5"
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cols = ["episode_index", "frame_index", F.ACTION, F.RGB, F.GOAL_RGB, F.CORRESPONDENCE, F.STATE, F.GOAL_POSE]
+    files = sorted((root / "data").rglob("*.parquet"))
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    parts: dict[str, list] = {k: [] for k in ("episode", "frame", "action", "rgb", "corr", "state", "goal_pose")}
+    goals: dict[int, np.ndarray] = {}
+    for f in files:
+        t = pq.read_table(f, columns=cols)
+        ep = np.asarray(t["episode_index"].to_numpy(), dtype=np.int32)
+        parts["episode"].append(ep)
+        parts["frame"].append(np.asarray(t["frame_index"].to_numpy(), dtype=np.int32))
+        a = t[F.ACTION].combine_chunks()
+        a = a.flatten() if pa.types.is_list(a.type) or pa.types.is_fixed_size_list(a.type) else a
+        parts["action"].append(np.asarray(a.to_numpy(), dtype=np.int64))
+        parts["rgb"].append(_decode_png_column(t[F.RGB]))
+        parts["corr"].append(_decode_corr_column(t[F.CORRESPONDENCE], res))
+        parts["state"].append(t[F.STATE].combine_chunks().flatten().to_numpy().reshape(-1, 3))
+        parts["goal_pose"].append(t[F.GOAL_POSE].combine_chunks().flatten().to_numpy().reshape(-1, 3))
+        first = np.unique(ep, return_index=True)
+        gcol = t[F.GOAL_RGB]
+        for e, i in zip(*first):
+            if int(e) not in goals:
+                goals[int(e)] = _decode_png_column(gcol.slice(int(i), 1))[0]
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    order = np.lexsort((data["frame"], data["episode"]))
+    data = {k: v[order] for k, v in data.items()}
+    eps = np.array(sorted(goals), dtype=np.int32)
+    with h5py.File(tmp, "w") as h:
+        for k, v in data.items():
+            h.create_dataset(k, data=v)
+        h.create_dataset("goal_rgb", data=np.stack([goals[int(e)] for e in eps]))
+        h.create_dataset("episodes", data=eps)
+        h.attrs["resolution"] = res
+        h.attrs["source"] = str(root.resolve())
+    os.replace(tmp, path)
+    return path
+
+
+@dataclass
+class TrainData:
+    """A dataset in RAM: every frame's RGB, correspondence, action; one goal image per episode."""
+
+    resolution: int
+    rgb: np.ndarray  # (N, R, R, 3) uint8
+    corr: np.ndarray  # (N, R, R, 3) float16
+    action: np.ndarray  # (N,)
+    episode: np.ndarray  # (N,) episode index
+    frame: np.ndarray  # (N,)
+    goal_rgb: np.ndarray  # (E, R, R, 3)
+    goal_of: np.ndarray  # (N,) row into goal_rgb
+    has_next: np.ndarray  # (N,) bool: frame t+1 of the same episode exists
+    state: np.ndarray
+    goal_pose: np.ndarray
+
+    @classmethod
+    def load(cls, root: Path, smooth: int = 0) -> "TrainData":
+        import h5py
+
+        path = build_cache(root)
+        with h5py.File(path, "r") as h:
+            d = {k: h[k][()] for k in ("rgb", "corr", "action", "episode", "frame", "goal_rgb", "episodes", "state", "goal_pose")}
+            res = int(h.attrs["resolution"])
+        row = {int(e): i for i, e in enumerate(d["episodes"])}
+        goal_of = np.array([row[int(e)] for e in d["episode"]], dtype=np.int64)
+        has_next = np.zeros(len(d["episode"]), dtype=bool)
+        has_next[:-1] = d["episode"][1:] == d["episode"][:-1]
+        corr = d["corr"]
+        if smooth and smooth > 1:
+            corr = np.stack([smooth_map(c.astype(np.float32), smooth) for c in corr]).astype(np.float16)
+        return cls(res, d["rgb"], corr, d["action"], d["episode"], d["frame"], d["goal_rgb"], goal_of, has_next,
+                   d["state"], d["goal_pose"])
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def indices(self, model_name: str) -> np.ndarray:
+        """Frames usable by a model (inverse dynamics needs the next frame)."""
+        if model_name == "inverse-dynamics":
+            return np.nonzero(self.has_next)[0]
+        return np.arange(len(self))
+
+
+def _images(x: np.ndarray):
+    import torch
+
+    t = torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
+    return t.mul_(1.0 / 255.0).sub_(0.5)
+
+
+def correspondence_input(corr: np.ndarray, resolution: int, use_valid_mask: bool):
+    """(B, R, R, 3) maps -> (B, C, R, R) float: offsets divided by the image size, optional mask."""
+    import torch
+
+    t = torch.from_numpy(np.ascontiguousarray(corr)).float().permute(0, 3, 1, 2)
+    scale = torch.tensor([1.0 / resolution, 1.0 / resolution, 1.0]).view(1, 3, 1, 1)
+    t = t * scale
+    return t if use_valid_mask else t[:, :2].contiguous()
+
+
+def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
+    """The tensors ``cfg``'s model reads for frames ``idx`` (see ``ModelConfig.inputs``)."""
+    import torch
+
+    out = []
+    for name in cfg.inputs:
+        if name == "correspondence":
+            out.append(correspondence_input(data.corr[idx], data.resolution, cfg.use_valid_mask))
+        elif name == "rgb":
+            out.append(_images(data.rgb[idx]))
+        elif name == "goal_rgb":
+            out.append(_images(data.goal_rgb[data.goal_of[idx]]))
+        elif name == "next_rgb":
+            out.append(_images(data.rgb[idx + 1]))
+        elif name == "prev_rgb":
+            prev = np.where(data.frame[idx] > 0, idx - 1, idx)
+            out.append(_images(data.rgb[prev]))
+    if cfg.name == "locomotion":
+        return [torch.cat(out, 1)]
+    return out

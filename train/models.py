@@ -1,0 +1,149 @@
+"""Models: the paper's perception module + action module, and the learned baselines.
+
+Every model is a config dataclass plus a module with a separable ``encoder`` (perception) and
+``head`` (action module), saved as ``model.safetensors`` + ``config.json``.
+
+Perception module (Li & Kosecka 2020): conv 5x5x16 stride 2 -> maxpool -> conv 3x3x32 -> maxpool
+-> conv 3x3x64 -> maxpool -> conv 1x1x1, every conv with BatchNorm + ReLU, giving a 16x16x1 map at
+256x256 input. At other resolutions the number of 2x2 max-pools adapts so the map stays 16x16:
+256 -> 3 pools (the paper), 128 -> 2 (the pool after the first conv is dropped), 64 -> 1.
+The action module flattens the 256 values and maps them to 7 outputs with one linear layer.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+MODEL_NAMES = ("lvs", "inverse-dynamics", "siamese", "locomotion")
+MAP_SIZE = 16
+NUM_ACTIONS = 7
+
+
+@dataclass
+class ModelConfig:
+    name: str = "lvs"
+    resolution: int = 128
+    #: lvs only: add the correspondence valid mask as a third input channel
+    use_valid_mask: bool = True
+    #: lvs only: averaging-filter size applied to the correspondence map (0/1 = off)
+    smooth: int = 0
+    num_actions: int = NUM_ACTIONS
+
+    def __post_init__(self):
+        if self.name not in MODEL_NAMES:
+            raise ValueError(f"unknown model {self.name!r}; use one of {', '.join(MODEL_NAMES)}")
+        if self.resolution not in (64, 128, 256):
+            raise ValueError(f"unsupported resolution {self.resolution}; use 64, 128 or 256")
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of one encoder input."""
+        if self.name == "lvs":
+            return 3 if self.use_valid_mask else 2
+        if self.name == "locomotion":
+            return 9
+        return 3
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """What the model reads, in order (see ``train.data``)."""
+        return {
+            "lvs": ("correspondence",),
+            "inverse-dynamics": ("rgb", "next_rgb"),
+            "siamese": ("rgb", "goal_rgb"),
+            "locomotion": ("prev_rgb", "rgb", "goal_rgb"),
+        }[self.name]
+
+    def to_json(self) -> str:
+        return json.dumps({"kind": "lvs-model", **asdict(self)}, indent=1)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+def _conv(cin, cout, k, stride=1):
+    return [nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)]
+
+
+class Perception(nn.Module):
+    """The paper's perception module: (B, C, R, R) -> (B, 256) for any R in {64, 128, 256}."""
+
+    def __init__(self, in_channels: int, resolution: int):
+        super().__init__()
+        pools = int(round(math.log2(resolution))) - 1 - int(math.log2(MAP_SIZE))  # after the stride-2 conv
+        if pools < 0 or pools > 3:
+            raise ValueError(f"resolution {resolution} cannot give a {MAP_SIZE}x{MAP_SIZE} map")
+        use_pool = [False] * (3 - pools) + [True] * pools  # drop the earliest pools first
+        layers: list[nn.Module] = []
+        for (cin, cout, k, s), pool in zip([(in_channels, 16, 5, 2), (16, 32, 3, 1), (32, 64, 3, 1)], use_pool):
+            layers += _conv(cin, cout, k, s)
+            if pool:
+                layers.append(nn.MaxPool2d(2))
+        layers += _conv(64, 1, 1)
+        self.net = nn.Sequential(*layers)
+        self.out_features = MAP_SIZE * MAP_SIZE
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).flatten(1)
+
+
+class ServoNet(nn.Module):
+    """``encoder`` applied to each of ``n_views`` inputs, features concatenated, ``head`` -> 7 values."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.n_views = 2 if cfg.name in ("inverse-dynamics", "siamese") else 1
+        self.encoder = Perception(cfg.in_channels, cfg.resolution)
+        self.head = nn.Linear(self.encoder.out_features * self.n_views, cfg.num_actions)
+
+    def features(self, *views: torch.Tensor) -> torch.Tensor:
+        if self.n_views == 1:
+            return self.encoder(views[0])
+        b = views[0].shape[0]
+        z = self.encoder(torch.cat(views, 0))  # one pass, shared weights
+        return torch.cat(z.split(b, 0), 1)
+
+    def forward(self, *views: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(*views))
+
+
+def build_model(cfg: ModelConfig) -> ServoNet:
+    return ServoNet(cfg)
+
+
+def save_model(model: ServoNet, run_dir: Path, extra_config: dict | None = None) -> None:
+    """``model.safetensors`` + ``config.json`` (written atomically)."""
+    import os
+
+    from safetensors.torch import save_file
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run_dir / "model.safetensors.tmp"
+    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp))
+    os.replace(tmp, run_dir / "model.safetensors")
+    cfg = json.loads(model.cfg.to_json())
+    if extra_config:
+        cfg = {**extra_config, "model": cfg}
+    else:
+        cfg = {"model": cfg}
+    tmpc = run_dir / "config.json.tmp"
+    tmpc.write_text(json.dumps(cfg, indent=1))
+    os.replace(tmpc, run_dir / "config.json")
+
+
+def load_model(run_dir: Path, device: str = "cpu") -> ServoNet:
+    from safetensors.torch import load_file
+
+    cfg_all = json.loads((Path(run_dir) / "config.json").read_text())
+    cfg = ModelConfig.from_dict(cfg_all["model"])
+    model = build_model(cfg)
+    model.load_state_dict(load_file(str(Path(run_dir) / "model.safetensors"), device=device))
+    return model.to(device).eval()
