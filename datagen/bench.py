@@ -43,18 +43,22 @@ def _one(root: Path, name: str, episodes: int, workers: int, resolution: int, se
     }
 
 
-def bench_datagen(episodes: int = 16, resolution: int = 128, seed: int = 0) -> dict:
+def bench_datagen(episodes: int = 16, resolution: int = 128, seed: int = 0, then=None) -> dict:
+    """``then(dataset_dir)``, if given, runs on the 2-worker dataset before the folder is removed."""
     from lvs.bench import bench_world
 
     root = Path(tempfile.mkdtemp(prefix="lvs-bench-dg-"))
+    after = None
     try:
         _one(root, "warmup", 2, 1, resolution, seed + 99)  # imports, texture cache
         one = _one(root, "w1", episodes, 1, resolution, seed)
         two = _one(root, "w2", 2 * episodes, 2, resolution, seed + 1)
         render = bench_world(resolutions=(resolution,), seconds=1.5)[f"render_fps_{resolution}"]
+        if then is not None:
+            after = then(root / "w2")
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    return {
+    res = {
         "resolution": resolution,
         "bare_render_fps": render,
         "one_worker": one,
@@ -62,3 +66,4 @@ def bench_datagen(episodes: int = 16, resolution: int = 128, seed: int = 0) -> d
         "per_worker_over_render": round(one["frames_per_s_per_worker"] / render, 3),
         "two_over_one": round(two["frames_per_s"] / one["frames_per_s"], 3),
     }
+    return res if then is None else (res, after)

@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from lvs.episodes import Episode
-from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS
+from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS, polar_errors
 from lvs.scenes import OCC_RESOLUTION, ROBOT_RADIUS, Scene, load_scene
 
 
@@ -43,17 +43,29 @@ def d_polar_batch(poses: np.ndarray, goal) -> np.ndarray:
 
 
 class Oracle:
-    """Expert with the true poses: a depth-``horizon`` exhaustive look-ahead over the 7 actions that
-    minimises d_polar, treats reaching the goal as best and steps into (inflated) obstacles as worst.
+    """Expert with the true poses: a goal-frame controller checked by a look-ahead search.
 
-    ``values`` after ``act`` holds the per-action values (negated best reachable cost) of the last step.
+    - The *look-ahead*: every sequence of ``horizon`` actions is scored by d_polar at its end;
+      reaching the goal scores best (earlier is better), stepping into (inflated) obstacles worst.
+      An action's look-ahead value is minus the best score of the sequences it starts.
+    - The *goal-frame controller* (the authors' unicycle law, K_alpha 1, K_beta -0.3) proposes a
+      heading change ``alpha + K_beta * beta`` for the step.
+    - ``values = look-ahead value - smooth_weight * |offset - proposal|``: the controller decides
+      wherever the look-ahead sees (near) ties, which is most steps, so the expert is a smooth,
+      learnable function of the relative goal pose; the look-ahead overrides it where the proposal
+      is clearly worse (a wall ahead, overshooting the goal).
+
+    ``values`` after ``act`` holds the 7 per-action values of the last step.
     """
 
     name = "oracle"
 
-    def __init__(self, horizon: int = 3, margin: float = 0.03):
+    def __init__(self, horizon: int = 3, margin: float = 0.03, smooth_weight: float = 0.1,
+                 k_alpha: float = 1.0, k_beta: float = -0.3):
         self.horizon = horizon
         self.margin = margin
+        self.smooth_weight = smooth_weight
+        self.k_alpha, self.k_beta = k_alpha, k_beta
         offs = np.asarray(HEADING_OFFSETS)
         # all action sequences of length `horizon`, first action slowest-varying
         seqs = np.stack(np.meshgrid(*([np.arange(NUM_ACTIONS)] * horizon), indexing="ij"), -1).reshape(-1, horizon)
@@ -102,12 +114,15 @@ class Oracle:
         per_first = cost.reshape(NUM_ACTIONS, -1).min(1)
         return -per_first
 
+    def proposal(self, pose, goal) -> float:
+        """The goal-frame controller's heading change for this step, clipped to the action range."""
+        _, alpha, beta = polar_errors(pose, goal)
+        return float(np.clip(self.k_alpha * alpha + self.k_beta * beta, -math.pi / 4, math.pi / 4))
+
     def act(self, observation: dict, info: dict) -> int:
         pose = info["pose"]
         goal = info.get("goal", self._goal)
-        self.values = self.action_values(pose, goal).astype(np.float32)
+        v = self.action_values(pose, goal)
+        v = v - self.smooth_weight * np.abs(np.asarray(HEADING_OFFSETS) - self.proposal(pose, goal))
+        self.values = v.astype(np.float32)
         return int(np.argmax(self.values))
-
-
-def heading_to(pose, point) -> float:
-    return math.atan2(point[1] - pose[1], point[0] - pose[0])

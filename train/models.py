@@ -6,7 +6,9 @@ Every model is a config dataclass plus a module with a separable ``encoder`` (pe
 Perception module (Li & Kosecka 2020): conv 5x5x16 stride 2 -> maxpool -> conv 3x3x32 -> maxpool
 -> conv 3x3x64 -> maxpool -> conv 1x1x1, every conv with BatchNorm + ReLU, giving a 16x16x1 map at
 256x256 input. At other resolutions the number of 2x2 max-pools adapts so the map stays 16x16:
-256 -> 3 pools (the paper), 128 -> 2 (the pool after the first conv is dropped), 64 -> 1.
+256 -> 3 pools (the paper), 128 -> 2 (the pool after the third conv is dropped), 64 -> 1 (only the
+pool after the first conv is kept). Dropping the *latest* pools keeps the early downsampling, so a
+128x128 step costs about a third of dropping the first pool (the convs run at 32x32 and 16x16).
 The action module flattens the 256 values and maps them to 7 outputs with one linear layer.
 """
 
@@ -80,7 +82,7 @@ class Perception(nn.Module):
         pools = int(round(math.log2(resolution))) - 1 - int(math.log2(MAP_SIZE))  # after the stride-2 conv
         if pools < 0 or pools > 3:
             raise ValueError(f"resolution {resolution} cannot give a {MAP_SIZE}x{MAP_SIZE} map")
-        use_pool = [False] * (3 - pools) + [True] * pools  # drop the earliest pools first
+        use_pool = [True] * pools + [False] * (3 - pools)  # drop the latest pools: cheapest, early downsampling
         layers: list[nn.Module] = []
         for (cin, cout, k, s), pool in zip([(in_channels, 16, 5, 2), (16, 32, 3, 1), (32, 64, 3, 1)], use_pool):
             layers += _conv(cin, cout, k, s)

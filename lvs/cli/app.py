@@ -77,14 +77,20 @@ def benchmark(
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
 ) -> None:
-    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame."""
+    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes."""
     from lvs.bench import bench_env, bench_world
 
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
     if datagen_episodes > 0:
         from datagen.bench import bench_datagen
+        from train.bench import bench_pretrain
 
-        res["datagen"] = bench_datagen(episodes=datagen_episodes)
+        # the pretrain loader is measured on the benchmark's own freshly generated dataset
+        res["datagen"], res["pretrain"] = bench_datagen(episodes=datagen_episodes, then=lambda d: bench_pretrain(d))
+    else:
+        from train.bench import bench_pretrain
+
+        res["pretrain"] = bench_pretrain(None)
     text = json.dumps(res, indent=2)
     typer.echo(text)
     if out is not None:
