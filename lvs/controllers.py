@@ -17,12 +17,18 @@ from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RAD
 from lvs.scenes import OCC_RESOLUTION, ROBOT_RADIUS, Scene, load_scene
 
 
+#: What a controller returns to stop the robot (IBVS's stopping rule); the episode ends there.
+STOP = -1
+
+
 class Controller(Protocol):
     name: str
 
     def reset(self, episode: Episode) -> None: ...
 
-    def act(self, observation: dict, info: dict) -> int: ...
+    def act(self, observation: dict, info: dict) -> int:
+        """An action index in 0..6, or ``STOP``."""
+        ...
 
 
 def _wrap_arr(a: np.ndarray) -> np.ndarray:

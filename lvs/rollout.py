@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Callable
 
-from lvs.controllers import Controller
+from lvs.controllers import STOP, Controller
 from lvs.episodes import Episode
 from lvs.geometry import heading_error, position_error
 
@@ -22,6 +22,7 @@ class EpisodeRecord:
     steps: int = 0
     final_position_error_m: float = 0.0
     final_heading_error_rad: float = 0.0
+    stopped: bool = False  # the controller stopped (e.g. IBVS converged or lost its features)
 
     @property
     def path_length(self) -> float:
@@ -42,6 +43,9 @@ def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook
     rec = EpisodeRecord(env.episode, poses=[info["pose"]])
     while True:
         action = int(controller.act(obs, info))
+        if action == STOP:
+            rec.stopped = True
+            break
         nobs, reward, terminated, truncated, ninfo = env.step(action)
         if on_step is not None:
             on_step(obs, info, action, reward, terminated, truncated, ninfo, controller)

@@ -165,6 +165,22 @@ def pretrain(
         raise typer.Exit(3) from None
 
 
+@app.command(name="eval")
+def evaluate(
+    dataset: Annotated[Path, typer.Option(help="Test dataset (lvs datagen --split test): its episodes are the benchmark.")],
+    out: Annotated[Path, typer.Option(help="Results folder: results.json, episodes.csv, results.md, PNG figures.")],
+    method: Annotated[list[str], typer.Option(help="Method (repeatable): oracle | ibvs | ibvs-FEATURES-DEPTH (FEATURES: gt4, gtdense, sift, orb, akaze; DEPTH: gtdepth, constdepth, noisydepth, nodepth) | RUN[@smoothK][@sigmaPX][@coverageP][@dis].")] = ["oracle"],
+    episodes: Annotated[Optional[int], typer.Option(help="Use only the first N episodes.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of noisy depth / corrupted correspondence.")] = 0,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace earlier results in --out.")] = False,
+) -> None:
+    """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""
+    from eval.runner import EvalConfig, markdown_table, run
+
+    res = run(EvalConfig(dataset=dataset, out=out, methods=list(method), episodes=episodes, seed=seed, overwrite=overwrite))
+    typer.echo(markdown_table(res), nl=False)
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),

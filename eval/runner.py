@@ -1,0 +1,195 @@
+"""``lvs eval``: every controller on the same held-out episodes, through the one rollout loop.
+
+The episodes are read from a ``--split test`` dataset's ``meta/lvs.json`` (scene, start, goal,
+oracle steps, range class), so every method faces exactly the same starts and goals.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from eval.ibvs import DEPTHS, FEATURES, IBVS
+from eval.metrics import summarize
+from lvs.controllers import Oracle
+from lvs.episodes import Episode
+from lvs.errors import UserError
+
+IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
+METHOD_HELP = (
+    "oracle | ibvs (= ibvs-gt4-gtdepth) | ibvs-FEATURES-DEPTH with FEATURES in "
+    + ", ".join(FEATURES) + " and DEPTH in " + ", ".join(DEPTHS)
+    + " | a run directory (lvs pretrain), optionally with correspondence options RUN@smoothK@sigmaPX@coverageP@dis"
+)
+
+
+def make_controller(method: str, resolution: int, seed: int = 0):
+    if method == "oracle":
+        return Oracle()
+    if method.startswith("ibvs"):
+        if method == "ibvs":
+            return IBVS("gt4", "gtdepth", seed=seed)
+        parts = method.split("-")
+        if method not in IBVS_VARIANTS or len(parts) != 3:
+            raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}")
+        return IBVS(parts[1], parts[2], seed=seed)
+    path, *opts = method.split("@")
+    if not Path(path).exists():
+        raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")
+    from eval.policy import CorrespondenceSource, PolicyController
+
+    ctrl = PolicyController(Path(path), CorrespondenceSource.parse(opts) if opts else None, seed=seed)
+    if ctrl.resolution != resolution:
+        raise UserError(f"{path} was trained at {ctrl.resolution}x{ctrl.resolution} but the test dataset is "
+                        f"{resolution}x{resolution}; evaluate on a dataset of the policy's resolution")
+    return ctrl
+
+
+@dataclass
+class EvalConfig:
+    dataset: Path
+    out: Path
+    methods: list[str] = field(default_factory=lambda: ["oracle"])
+    episodes: int | None = None
+    seed: int = 0
+    overwrite: bool = False
+
+    def __post_init__(self):
+        self.dataset, self.out = Path(self.dataset), Path(self.out)
+        if not self.methods:
+            raise UserError("give at least one --method (see lvs eval --help)")
+        if self.episodes is not None and self.episodes <= 0:
+            raise UserError(f"--episodes must be positive, got {self.episodes}")
+
+
+def _check_out(cfg: EvalConfig) -> None:
+    out = cfg.out
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; give a folder for the results")
+    if out.is_dir() and any(out.iterdir()):
+        if not (out / "results.json").exists():
+            raise UserError(f"--out {out} holds other files; choose a new or empty folder")
+        if not cfg.overwrite:
+            raise UserError(f"--out {out} holds earlier results; pass --overwrite to replace them or choose a new folder")
+
+
+def run(cfg: EvalConfig) -> dict:
+    from tqdm import tqdm
+
+    from lvs.env import ServoNavEnv
+    from lvs.rollout import run_episode
+    from train.data import dataset_meta
+
+    meta = dataset_meta(cfg.dataset)
+    res = int(meta["resolution"])
+    if meta["split"] != "test":
+        print(f"lvs: warning: {cfg.dataset} is a {meta['split']} split; scores on training scenes are not held-out", file=sys.stderr)
+    episodes = [Episode.from_dict(e) for e in meta["episodes"]][: cfg.episodes]
+    controllers = [make_controller(m, res, cfg.seed) for m in cfg.methods]  # validate all before any work
+    names = []
+    for m, c in zip(cfg.methods, controllers):
+        n = m if (m == "oracle" or m.startswith("ibvs")) else c.name
+        names.append(n if n not in names else f"{n}#{len(names)}")
+    _check_out(cfg)
+    env = ServoNavEnv(scenes=sorted({e.scene for e in episodes}), resolution=res, max_steps=int(meta["max_steps"]))
+    results = {"methods": {}, "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
+               "resolution": res, "episodes": len(episodes)}
+    rows, records_by = [], {}
+    for name, ctrl in zip(names, controllers):
+        recs = []
+        t0 = time.perf_counter()
+        for i, ep in enumerate(tqdm(episodes, desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)):
+            rec = run_episode(env, ctrl, ep)
+            recs.append(rec)
+            rows.append({"method": name, "episode": i, "scene": ep.scene, "range": ep.range, "success": int(rec.success),
+                         "collision": int(rec.collision), "stopped": int(rec.stopped), "steps": rec.steps,
+                         "oracle_steps": ep.oracle_steps, "final_position_error_m": round(rec.final_position_error_m, 4),
+                         "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
+                         "path_length_m": round(rec.path_length, 3)})
+        summary = summarize(recs)
+        summary["seconds"] = round(time.perf_counter() - t0, 1)
+        results["methods"][name] = summary
+        records_by[name] = recs
+    env.close()
+    if cfg.out.exists() and cfg.overwrite:
+        shutil.rmtree(cfg.out)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    (cfg.out / "results.json").write_text(json.dumps(results, indent=1))
+    with open(cfg.out / "episodes.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (cfg.out / "results.md").write_text(markdown_table(results))
+    _plots(cfg.out, results, records_by, episodes)
+    return results
+
+
+def markdown_table(results: dict) -> str:
+    lines = ["| method | success | short | long | SPL | final pos. err [m] | collisions | episodes |",
+             "|---|---|---|---|---|---|---|---|"]
+
+    def pct(x, ci=None):
+        if x != x:
+            return "–"
+        s = f"{100 * x:.1f}%"
+        return s + (f" [{100 * ci[0]:.0f}–{100 * ci[1]:.0f}]" if ci else "")
+
+    for name, m in results["methods"].items():
+        lines.append(f"| {name} | {pct(m['success_rate'], m['success_rate_ci95'])} | {pct(m['success_rate_short'])} | "
+                     f"{pct(m['success_rate_long'])} | {m['spl']:.3f} | {m['final_position_error_m']:.2f} | "
+                     f"{m['collisions']} | {m['episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plots(out: Path, results: dict, records_by: dict, episodes: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["methods"])
+    fig, ax = plt.subplots(figsize=(max(5, 1.3 * len(names)), 3.6))
+    x = np.arange(len(names))
+    for k, (key, lab) in enumerate((("success_rate", "overall"), ("success_rate_short", "short"), ("success_rate_long", "long"))):
+        vals = [results["methods"][n][key] for n in names]
+        ax.bar(x + (k - 1) * 0.27, [0 if v != v else v for v in vals], 0.27, label=lab)
+    ax.set_xticks(x, names, rotation=20, ha="right", fontsize=8)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "success.png", dpi=90)
+    plt.close(fig)
+
+    # top-down trajectories of the first few episodes, every method
+    from lvs.scenes import OCC_RESOLUTION, load_scene
+
+    k = min(4, len(episodes))
+    fig, axes = plt.subplots(1, k, figsize=(4 * k, 4), squeeze=False)
+    for j in range(k):
+        ep = episodes[j]
+        a = axes[0, j]
+        sc = load_scene(ep.scene)
+        occ = sc.occupancy
+        a.imshow(~occ, cmap="gray", origin="lower", extent=(0, occ.shape[1] * OCC_RESOLUTION, 0, occ.shape[0] * OCC_RESOLUTION))
+        for n in names:
+            p = np.array(records_by[n][j].poses)
+            a.plot(p[:, 0], p[:, 1], "-", lw=1.5, label=n)
+        a.plot(*ep.start_pose[:2], "ko")
+        a.plot(*ep.goal_pose[:2], "r*", ms=12)
+        xs = [ep.start_pose[0], ep.goal_pose[0]]
+        ys = [ep.start_pose[1], ep.goal_pose[1]]
+        a.set_xlim(min(xs) - 1.5, max(xs) + 1.5)
+        a.set_ylim(min(ys) - 1.5, max(ys) + 1.5)
+        a.set_title(f"{ep.scene} ({ep.range})", fontsize=9)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "trajectories.png", dpi=80)
+    plt.close(fig)

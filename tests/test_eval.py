@@ -1,0 +1,110 @@
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from eval.ibvs import IBVS, interaction_matrix
+from lvs.camera import project, renderer_intrinsics, world_to_camera
+from lvs.episodes import Episode
+from lvs.geometry import step_pose, wrap
+
+
+@pytest.fixture(scope="module")
+def eval_dataset(tmp_path_factory):
+    from datagen.generate import DatagenConfig, run
+
+    return run(DatagenConfig(out=tmp_path_factory.mktemp("ev") / "test", split="test", episodes=12, seed=4,
+                             resolution=64, shard_size=6))
+
+
+def test_interaction_matrix_matches_finite_differences():
+    K = renderer_intrinsics(128)
+    rng = np.random.default_rng(0)
+    pose = (1.0, 2.0, 0.3)
+    pts = np.stack([pose[0] + rng.uniform(1, 4, 20) * math.cos(pose[2]) - rng.uniform(-1, 1, 20) * math.sin(pose[2]),
+                    pose[1] + rng.uniform(1, 4, 20) * math.sin(pose[2]) + rng.uniform(-1, 1, 20) * math.cos(pose[2]),
+                    rng.uniform(0.0, 1.0, 20)], 1)
+    cam = world_to_camera(pts, pose)
+    uv = project(cam, K)
+    L = interaction_matrix(uv, cam[:, 2], K)
+    eps = 1e-5
+    # forward motion v_z: the camera moves along its optical axis (the robot's heading)
+    fwd = (pose[0] + eps * math.cos(pose[2]), pose[1] + eps * math.sin(pose[2]), pose[2])
+    duv = (project(world_to_camera(pts, fwd), K) - uv) / eps
+    assert np.allclose(duv.reshape(-1), L[:, 1], rtol=1e-3, atol=1e-3)
+    # rotation omega_y about the camera's (downward) y axis = a clockwise robot turn
+    rot = (pose[0], pose[1], wrap(pose[2] - eps))
+    duv = (project(world_to_camera(pts, rot), K) - uv) / eps
+    assert np.allclose(duv.reshape(-1), L[:, 2], rtol=1e-3, atol=1e-3)
+    # lateral motion v_x: the camera moves to its right
+    right = (pose[0] + eps * math.sin(pose[2]), pose[1] - eps * math.cos(pose[2]), pose[2])
+    duv = (project(world_to_camera(pts, right), K) - uv) / eps
+    assert np.allclose(duv.reshape(-1), L[:, 0], rtol=1e-3, atol=1e-3)
+
+
+def test_ibvs_gt_converges_on_easy_episodes():
+    from lvs.env import ServoNavEnv
+    from lvs.rollout import run_episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    rng = np.random.default_rng(2)
+    wins, n = 0, 0
+    while n < 8:
+        sid = env.scene_ids[n % len(env.scene_ids)]
+        scene = env.world_for(sid).scene
+        start = scene.sample_free_pose(rng, 0.6)
+        if scene.free_distance_ahead(start, 2.0) < 2.0:
+            continue
+        goal = start
+        for a in [3] * int(rng.integers(5, 12)) + [int(rng.choice([2, 4]))]:
+            goal = step_pose(goal, a)
+        rec = run_episode(env, IBVS("gt4", "gtdepth"), Episode(sid, start, goal))
+        wins += rec.success
+        n += 1
+    env.close()
+    assert wins >= 7, wins
+
+
+def _lvs(*args):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, timeout=900)
+
+
+def test_eval_oracle_and_results_contract(eval_dataset, tmp_path):
+    out = tmp_path / "res"
+    r = _lvs("eval", "--dataset", eval_dataset, "--out", out, "--method", "oracle", "--method", "ibvs")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())
+    assert {"methods", "split", "seed"} <= set(res) and res["split"] == "test"
+    for name in ("oracle", "ibvs"):
+        m = res["methods"][name]
+        for k in ("success_rate", "success_rate_short", "success_rate_long", "spl", "episodes",
+                  "final_position_error_m", "final_heading_error_rad", "collisions"):
+            assert k in m, k
+        assert m["episodes"] == 12
+    assert res["methods"]["oracle"]["success_rate"] >= 0.98
+    assert res["methods"]["oracle"]["spl"] > 0.9
+    assert (out / "episodes.csv").exists() and (out / "success.png").exists() and (out / "trajectories.png").exists()
+
+
+def test_eval_bad_inputs(eval_dataset, tiny_datasets, tmp_path):
+    def one_line(r, needle):
+        assert r.returncode == 2, r.stderr[-1500:]
+        lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
+        assert len(lines) == 1 and needle in lines[0], r.stderr
+
+    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "ibvs-foo-bar"), "unknown method")
+    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "nonsense"), "unknown method")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "mine.txt").write_text("keep")
+    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", other, "--method", "oracle"), "other files")
+    assert (other / "mine.txt").read_text() == "keep"
+    # a 64x64 policy on a dataset of another resolution
+    from train.models import ModelConfig, build_model, save_model
+
+    run_dir = tmp_path / "run128"
+    save_model(build_model(ModelConfig(name="lvs", resolution=128)), run_dir)
+    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "b", "--method", run_dir), "resolution")
