@@ -3,6 +3,7 @@ datagen, finetune evaluation and ``lvs eval``."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -26,18 +27,17 @@ class EpisodeRecord:
 
     @property
     def path_length(self) -> float:
-        import math
-
         return sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in zip(self.poses, self.poses[1:]))
 
 
 #: ``on_step(obs, info, action, reward, terminated, truncated, next_info, controller)`` is called once
-#: per step *before* the environment advances the observation the controller acted on is ``obs``.
+#: per step, after the env stepped; ``obs``/``info`` are what the controller acted on.
 StepHook = Callable[..., None]
 
 
 def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook | None = None) -> EpisodeRecord:
-    """Drive ``controller`` on ``episode`` in ``env`` until success, collision or the step limit."""
+    """Drive ``controller`` on ``episode`` in ``env`` until success, collision, the step limit or the
+    controller's ``STOP``."""
     obs, info = env.reset(options={"episode": episode})
     controller.reset(env.episode)
     rec = EpisodeRecord(env.episode, poses=[info["pose"]])

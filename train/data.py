@@ -178,6 +178,22 @@ def correspondence_input(corr: np.ndarray, resolution: int, use_valid_mask: bool
     return t if use_valid_mask else t[:, :2].contiguous()
 
 
+def mirror(views: list, actions, flip, cfg):
+    """Left-right mirror augmentation of the samples where ``flip`` is set: the images (or the
+    correspondence map, with ``du`` negated) are flipped horizontally and action ``a`` becomes
+    ``6 - a`` - the mirrored world with the mirrored expert (the action set is symmetric)."""
+    import torch
+
+    f = torch.as_tensor(flip, dtype=torch.bool)
+    out = []
+    for v in views:
+        m = v.flip(3)
+        if cfg.name == "lvs":
+            m[:, 0] = -m[:, 0]
+        out.append(torch.where(f[:, None, None, None], m, v))
+    return out, torch.where(f, 6 - actions, actions)
+
+
 def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
     """The tensors ``cfg``'s model reads for frames ``idx`` (see ``ModelConfig.inputs``)."""
     import torch

@@ -42,6 +42,7 @@ class PretrainConfig:
     checkpoint_every: int = 250
     smooth: int = 0
     use_valid_mask: bool = True
+    augment: bool = True
     val_frames: int = 4096
 
     def __post_init__(self):
@@ -155,7 +156,7 @@ def run(cfg: PretrainConfig) -> Path:
     import torch.nn.functional as Fn
     from tqdm import tqdm
 
-    from train.data import TrainData, dataset_meta, model_inputs
+    from train.data import TrainData, dataset_meta, mirror, model_inputs
     from train.models import ModelConfig, build_model
 
     meta = dataset_meta(cfg.dataset)
@@ -208,8 +209,11 @@ def run(cfg: PretrainConfig) -> Path:
         while step < cfg.steps:
             rng = np.random.default_rng([cfg.seed, step])  # batch of step s is fixed: resume-exact
             idx = rng.choice(pool, size=min(cfg.batch_size, len(pool)), replace=len(pool) < cfg.batch_size)
-            x = [t.to(cfg.device) for t in model_inputs(data, idx, mcfg)]
-            y = torch.from_numpy(data.action[idx]).to(cfg.device)
+            x = model_inputs(data, idx, mcfg)
+            y = torch.from_numpy(data.action[idx])
+            if cfg.augment:
+                x, y = mirror(x, y, rng.random(len(idx)) < 0.5, mcfg)
+            x, y = [t.to(cfg.device) for t in x], y.to(cfg.device)
             logits = model(*x)
             loss = Fn.cross_entropy(logits, y)
             if not math.isfinite(float(loss)):

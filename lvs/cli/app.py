@@ -147,6 +147,7 @@ def pretrain(
     seed: Annotated[int, typer.Option(help="Seed of initialisation and batch sampling.")] = 0,
     smooth: Annotated[int, typer.Option(help="lvs: averaging filter size on the correspondence map (0 = off).")] = 0,
     valid_mask: Annotated[bool, typer.Option(help="lvs: feed the correspondence valid mask as a third channel.")] = True,
+    augment: Annotated[bool, typer.Option(help="Left-right mirror augmentation (image flipped, action a -> 6 - a).")] = True,
     eval_every: Annotated[int, typer.Option(help="Steps between validation passes.")] = 250,
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 250,
 ) -> None:
@@ -156,7 +157,7 @@ def pretrain(
     cfg = PretrainConfig(
         dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
         batch_size=batch_size, lr=lr, val=val, device=device, seed=seed, smooth=smooth,
-        use_valid_mask=valid_mask, eval_every=eval_every, checkpoint_every=checkpoint_every,
+        use_valid_mask=valid_mask, augment=augment, eval_every=eval_every, checkpoint_every=checkpoint_every,
     )
     try:
         typer.echo(str(run(cfg)))
@@ -185,23 +186,38 @@ def evaluate(
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, then train and test datasets (the stages built so far). Rerunning reuses what is there."""
+    """Run the pipeline at a small scale: scene previews, train and test datasets, a pretrained lvs policy, and an evaluation against the oracle and IBVS on the held-out episodes. Rerunning reuses the datasets and resumes the run."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
     from datagen.generate import DatagenConfig, run as run_datagen
+    from eval.runner import EvalConfig, markdown_table, run as run_eval
+    from train.pretrain import PretrainConfig, run as run_pretrain
 
     typer.echo("[demo] scene previews")
     for path in run_preview([scene_id(f, 0) for f in FAMILIES], out / "preview"):
         typer.echo(f"  {path}")
-    for split, n in (("train", 32), ("test", 12)):
+    sets = {}
+    for split, n in (("train", 60), ("test", 24)):
         typer.echo(f"[demo] datagen {split}: {n} episodes at 128x128")
-        ds = out / f"{split}-128"
+        ds = sets[split] = out / f"{split}-128"
         if (ds / "meta" / "lvs.json").exists():
             typer.echo(f"  {ds} (already there)")
             continue
-        run_datagen(DatagenConfig(out=ds, split=split, episodes=n, seed=0, workers=2, shard_size=8))
+        run_datagen(DatagenConfig(out=ds, split=split, episodes=n, seed=0, workers=2, shard_size=10))
         typer.echo(f"  {ds} (card: {ds / 'README.md'})")
+    run_dir = out / "pretrain-lvs"
+    typer.echo("[demo] pretrain lvs (perception module on the correspondence map), 400 steps")
+    run_pretrain(PretrainConfig(dataset=sets["train"], val=sets["test"], model="lvs", out=run_dir, steps=400,
+                                eval_every=100, checkpoint_every=100))
+    val = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines() if "val_accuracy" in l]
+    typer.echo(f"  held-out action accuracy {val[-1]['val_accuracy']:.1%}")
+    typer.echo("[demo] eval on the held-out test episodes")
+    res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
+                              methods=["oracle", "ibvs", "ibvs-gt4-nodepth", str(run_dir), f"{run_dir}@smooth5", f"{run_dir}@dis"],
+                              overwrite=True))
+    typer.echo(markdown_table(res), nl=False)
+    typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}")
 
 
 def _user(fn, *args, **kwargs):
