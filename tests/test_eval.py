@@ -108,3 +108,44 @@ def test_eval_bad_inputs(eval_dataset, tiny_datasets, tmp_path):
     run_dir = tmp_path / "run128"
     save_model(build_model(ModelConfig(name="lvs", resolution=128)), run_dir)
     one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "b", "--method", run_dir), "resolution")
+
+
+def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_datasets, tmp_path):
+    from train.pretrain import PretrainConfig, run
+
+    train, _ = tiny_datasets
+    run_dir = run(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "lvs64", steps=4, batch_size=16,
+                                 checkpoint_every=2))
+    sib = run(PretrainConfig(dataset=train, model="locomotion", out=tmp_path / "loco64", steps=2, batch_size=8,
+                             checkpoint_every=2))
+    out = tmp_path / "res"
+    r = _lvs("eval", "--dataset", eval_dataset, "--out", out, "--episodes", 3, "--method", run_dir,
+             "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method", sib)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["methods"]) == {"lvs64", "lvs64@sigma4@coverage0.8@smooth5", "lvs64@dis", "loco64"}
+    assert all(m["episodes"] == 3 for m in res["methods"].values())
+    r = _lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", f"{run_dir}@blur3")
+    assert r.returncode == 2 and "@blur3" in r.stderr
+
+
+def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
+    from eval.policy import dis_correspondence
+    from lvs.correspondence import correspondence_map
+    from lvs.sim import World
+
+    world = World(textured_scene, 128)
+    rng = np.random.default_rng(3)
+    errs = []
+    for _ in range(3):
+        start = textured_scene.sample_free_pose(rng, 0.6)
+        goal = step_pose(step_pose(start, 3), 4)
+        rgb, d = world.render(start)
+        grgb, gd = world.render(goal)
+        gt = correspondence_map(d, start, gd, goal, world.intrinsics)
+        est = dis_correspondence(rgb, grgb)
+        both = (gt[..., 2] > 0) & (est[..., 2] > 0)
+        assert both.mean() > 0.2
+        errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
+    world.close()
+    assert max(errs) < 1.5, errs

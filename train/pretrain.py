@@ -216,8 +216,8 @@ def run(cfg: PretrainConfig) -> Path:
             x, y = [t.to(cfg.device) for t in x], y.to(cfg.device)
             logits = model(*x)
             loss = Fn.cross_entropy(logits, y)
-            if not math.isfinite(float(loss)):
-                raise Diverged(f"loss became {float(loss)} at step {step + 1}; kept the checkpoint of step {last_good} in {run_dir}")
+            if not math.isfinite(loss.item()):
+                raise Diverged(f"loss became {loss.item()} at step {step + 1}; kept the checkpoint of step {last_good} in {run_dir}")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
