@@ -228,12 +228,12 @@ def run(cfg: PretrainConfig) -> Path:
                 sps = (step - n_last) * cfg.batch_size / max(now - t_last, 1e-9)
                 t_last, n_last = now, step
                 acc = float((logits.argmax(1) == y).float().mean())
-                log({"step": step, "loss": float(loss), "train_batch_accuracy": acc, "samples_per_s": sps})
-                bar.set_postfix(loss=f"{float(loss):.3f}", acc=f"{acc:.2f}")
+                log({"step": step, "loss": loss.item(), "train_batch_accuracy": acc, "samples_per_s": sps})
+                bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc:.2f}")
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(model, val, mcfg, vframes, cfg.device)
                 log({"step": step, "val_accuracy": ev["accuracy"], "val_loss": ev["loss"]})
-                bar.set_postfix(loss=f"{float(loss):.3f}", val_acc=f"{ev['accuracy']:.3f}")
+                bar.set_postfix(loss=f"{loss.item():.3f}", val_acc=f"{ev['accuracy']:.3f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_checkpoint(run_dir, model, opt, step, {k: v for k, v in full_cfg.items()})
                 last_good = step
