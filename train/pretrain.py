@@ -43,6 +43,7 @@ class PretrainConfig:
     smooth: int = 0
     use_valid_mask: bool = True
     augment: bool = True
+    lr_schedule: str = "cosine"
     val_frames: int = 4096
 
     def __post_init__(self):
@@ -57,6 +58,14 @@ class PretrainConfig:
                 raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if not self.lr > 0:
             raise UserError(f"--lr must be positive, got {self.lr}")
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
+
+    def lr_at(self, step: int) -> float:
+        """Learning rate of step ``step`` (0-based): cosine decay to 0 over ``steps``, or constant."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        return self.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, self.steps) / self.steps))
 
     def identity(self) -> dict:
         d = asdict(self)
@@ -218,6 +227,8 @@ def run(cfg: PretrainConfig) -> Path:
             loss = Fn.cross_entropy(logits, y)
             if not math.isfinite(loss.item()):
                 raise Diverged(f"loss became {loss.item()} at step {step + 1}; kept the checkpoint of step {last_good} in {run_dir}")
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr_at(step)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -228,7 +239,7 @@ def run(cfg: PretrainConfig) -> Path:
                 sps = (step - n_last) * cfg.batch_size / max(now - t_last, 1e-9)
                 t_last, n_last = now, step
                 acc = float((logits.argmax(1) == y).float().mean())
-                log({"step": step, "loss": loss.item(), "train_batch_accuracy": acc, "samples_per_s": sps})
+                log({"step": step, "loss": loss.item(), "train_batch_accuracy": acc, "samples_per_s": sps, "lr": cfg.lr_at(step - 1)})
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc:.2f}")
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(model, val, mcfg, vframes, cfg.device)

@@ -141,7 +141,8 @@ def pretrain(
     out: Annotated[Optional[Path], typer.Option(help="Run folder. Default: runs/pretrain-{model}.")] = None,
     steps: Annotated[int, typer.Option(help="Optimizer steps (a rerun with more steps extends the run).")] = 1500,
     batch_size: Annotated[int, typer.Option(help="Batch size.")] = 128,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    lr: Annotated[float, typer.Option(help="Adam learning rate (peak, with --lr-schedule cosine).")] = 1e-3,
+    lr_schedule: Annotated[str, typer.Option(help="cosine (decay to 0 over --steps) or constant.")] = "cosine",
     val: Annotated[Optional[Path], typer.Option(help="Held-out dataset for validation accuracy (the test split).")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     seed: Annotated[int, typer.Option(help="Seed of initialisation and batch sampling.")] = 0,
@@ -156,7 +157,7 @@ def pretrain(
 
     cfg = PretrainConfig(
         dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
-        batch_size=batch_size, lr=lr, val=val, device=device, seed=seed, smooth=smooth,
+        batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, smooth=smooth,
         use_valid_mask=valid_mask, augment=augment, eval_every=eval_every, checkpoint_every=checkpoint_every,
     )
     try:
