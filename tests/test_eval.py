@@ -149,3 +149,17 @@ def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
         errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
     world.close()
     assert max(errs) < 1.5, errs
+
+
+def test_eval_help_lists_every_variant():
+    from eval.runner import IBVS_VARIANTS
+
+    r = _lvs("eval", "--help")
+    assert r.returncode == 0
+    flat = " ".join(r.stdout.split()).replace("│", "").replace(" ", "")
+    for v in IBVS_VARIANTS + ["oracle", "@smoothK", "@dis"]:
+        assert v.replace(" ", "") in flat, v
+    from eval.ibvs import DEPTHS, FEATURES
+    from lvs.cli import app
+
+    assert app._IBVS_FEATURES == FEATURES and app._IBVS_DEPTHS == DEPTHS

@@ -167,11 +167,21 @@ def pretrain(
         raise typer.Exit(3) from None
 
 
+_IBVS_FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")  # mirrors eval.ibvs (kept light: no cv2 import)
+_IBVS_DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
+_METHOD_HELP = (
+    "Method, repeatable. oracle; ibvs (= ibvs-gt4-gtdepth); "
+    + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
+    + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
+    "@smoothK, @sigmaPX, @coverageP, @dis (e.g. runs/pretrain-lvs@smooth5@sigma8)."
+)
+
+
 @app.command(name="eval")
 def evaluate(
     dataset: Annotated[Path, typer.Option(help="Test dataset (lvs datagen --split test): its episodes are the benchmark.")],
     out: Annotated[Path, typer.Option(help="Results folder: results.json, episodes.csv, results.md, PNG figures.")],
-    method: Annotated[list[str], typer.Option(help="Method (repeatable): oracle | ibvs | ibvs-FEATURES-DEPTH (FEATURES: gt4, gtdense, sift, orb, akaze; DEPTH: gtdepth, constdepth, noisydepth, nodepth) | RUN[@smoothK][@sigmaPX][@coverageP][@dis].")] = ["oracle"],
+    method: Annotated[list[str], typer.Option(help=_METHOD_HELP)] = ["oracle"],
     episodes: Annotated[Optional[int], typer.Option(help="Use only the first N episodes.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of noisy depth / corrupted correspondence.")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace earlier results in --out.")] = False,
