@@ -60,9 +60,14 @@ class EvalConfig:
     episodes: int | None = None
     seed: int = 0
     overwrite: bool = False
+    suite: str | None = None
 
     def __post_init__(self):
         self.dataset, self.out = Path(self.dataset), Path(self.out)
+        if self.suite:
+            from eval.suites import expand
+
+            self.methods = expand(self.suite, list(self.methods))
         if not self.methods:
             raise UserError("give at least one --method (see lvs eval --help)")
         if self.episodes is not None and self.episodes <= 0:
@@ -81,6 +86,7 @@ def _check_out(cfg: EvalConfig) -> None:
 
 
 def run(cfg: EvalConfig) -> dict:
+    """Evaluate every method; write the outputs; return the results dict."""
     from tqdm import tqdm
 
     from lvs.env import ServoNavEnv
@@ -114,6 +120,8 @@ def run(cfg: EvalConfig) -> dict:
                          "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
                          "path_length_m": round(rec.path_length, 3)})
         summary = summarize(recs)
+        if hasattr(ctrl, "cfg"):
+            summary["model"] = ctrl.cfg.name
         summary["seconds"] = round(time.perf_counter() - t0, 1)
         results["methods"][name] = summary
         records_by[name] = recs
@@ -126,7 +134,12 @@ def run(cfg: EvalConfig) -> dict:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    (cfg.out / "results.md").write_text(markdown_table(results))
+    md = markdown_table(results)
+    if cfg.suite:
+        from eval.suites import report
+
+        md += f"\n### {cfg.suite} (paper beside ours)\n\n" + report(cfg.suite, results, dict(zip(cfg.methods, names)), cfg.out)
+    (cfg.out / "results.md").write_text(md)
     _plots(cfg.out, results, records_by, episodes)
     return results
 

@@ -163,3 +163,21 @@ def test_eval_help_lists_every_variant():
     from lvs.cli import app
 
     assert app._IBVS_FEATURES == FEATURES and app._IBVS_DEPTHS == DEPTHS
+
+
+def test_suites_table3_and_noise(eval_dataset, tiny_datasets, tmp_path):
+    from eval.runner import EvalConfig, run as run_eval
+    from train.pretrain import PretrainConfig, run
+
+    train, _ = tiny_datasets
+    run_dir = run(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "lvs64", steps=2, batch_size=8,
+                                 checkpoint_every=2))
+    res = run_eval(EvalConfig(dataset=eval_dataset, out=tmp_path / "t3", suite="table3", episodes=2,
+                              methods=[f"{run_dir}@smooth5"]))
+    assert "ibvs-sift-gtdepth" in res["methods"] and "ibvs-gt4-nodepth" in res["methods"]
+    md = (tmp_path / "t3" / "table3.md").read_text()
+    assert "80.4" in md and "LVS" in md  # the paper's figures beside ours
+    res = run_eval(EvalConfig(dataset=eval_dataset, out=tmp_path / "noise", suite="noise", episodes=2, methods=[str(run_dir)]))
+    assert len(res["methods"]) == 10 and (tmp_path / "noise" / "noise.png").exists()
+    with pytest.raises(Exception, match="needs at least one"):
+        EvalConfig(dataset=eval_dataset, out=tmp_path / "x", suite="noise", methods=["oracle"])

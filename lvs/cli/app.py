@@ -185,12 +185,18 @@ def evaluate(
     episodes: Annotated[Optional[int], typer.Option(help="Use only the first N episodes.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of noisy depth / corrupted correspondence.")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace earlier results in --out.")] = False,
+    suite: Annotated[
+        Optional[str],
+        typer.Option(help="table1 (perception inputs: give the pretrain runs), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given); the paper's figures are printed beside ours."),
+    ] = None,
 ) -> None:
     """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""
-    from eval.runner import EvalConfig, markdown_table, run
+    from eval.runner import EvalConfig, run
 
-    res = run(EvalConfig(dataset=dataset, out=out, methods=list(method), episodes=episodes, seed=seed, overwrite=overwrite))
-    typer.echo(markdown_table(res), nl=False)
+    cfg = EvalConfig(dataset=dataset, out=out, methods=list(method), episodes=episodes, seed=seed, overwrite=overwrite,
+                     suite=suite)
+    run(cfg)
+    typer.echo((out / "results.md").read_text(), nl=False)
 
 
 @app.command()

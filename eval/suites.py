@@ -1,0 +1,126 @@
+"""Suites that reproduce the paper's comparisons, with the paper's figures beside ours.
+
+- ``table1``: perception inputs (the given pretrain runs: locomotion, siamese, lvs, lvs@smooth5);
+- ``table3``: IBVS variants by scene family (plus the given lvs run, the paper's last row);
+- ``noise``: offset-noise sigma and coverage sweeps of the given lvs run, smoothed as in the paper.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lvs.errors import UserError
+
+SUITES = ("table1", "table3", "noise")
+
+PAPER_TABLE1 = {  # success short / long
+    "locomotion": (26.5, 18.2),
+    "siamese": (14.3, 28.8),
+    "lvs": (85.7, 80.3),
+    "lvs@smooth5": (90.9, 86.9),
+}
+PAPER_TABLE3 = {  # textured / non-textured / corridor
+    "ibvs-gt4-gtdepth": ("GtCorr + GtDepth", (80.4, 72.2, 80.4)),
+    "ibvs-orb-gtdepth": ("LearnedCorr + GtDepth (ORB stands in)", (40.0, 23.2, 32.9)),
+    "ibvs-sift-gtdepth": ("SIFT + GtDepth", (41.3, 18.5, 24.7)),
+    "ibvs-gt4-noisydepth": ("GtCorr + noisyDepth", (52.0, 42.5, 46.8)),
+    "ibvs-gt4-constdepth": ("GtCorr + constantDepth", (57.0, 56.2, 48.3)),
+    "ibvs-gt4-nodepth": ("GtCorr + noDepth", (32.8, 29.9, 28.2)),
+    "lvs": ("LVS (GtDenseCorr + noDepth)", (87.6, 88.8, 84.8)),
+}
+NOISE_SIGMAS = (0, 4, 8, 16, 32)
+NOISE_COVERAGES = (0.9, 0.8, 0.7, 0.6, 0.5)
+PAPER_SIGMA = (87.6, 86.6, 82.3, 79.9, 80.2)
+PAPER_COVERAGE = (86.5, 86.4, 85.1, 80.6, 77.0)
+
+
+def _runs(methods: list[str]) -> list[str]:
+    return [m for m in methods if m != "oracle" and not m.startswith("ibvs")]
+
+
+def expand(suite: str, methods: list[str]) -> list[str]:
+    """The methods a suite evaluates, given the user's ``--method`` list."""
+    if suite not in SUITES:
+        raise UserError(f"unknown --suite {suite!r}; use one of {', '.join(SUITES)}")
+    runs = _runs(methods)
+    if suite == "table3":
+        return list(dict.fromkeys(["oracle", *[k for k in PAPER_TABLE3 if k != "lvs"], *methods]))
+    if not runs:
+        raise UserError(f"--suite {suite} needs at least one lvs pretrain run as --method RUN")
+    if suite == "table1":
+        out = list(methods)
+        for r in runs:
+            if "@" not in r:
+                out.append(f"{r}@smooth5")
+        return list(dict.fromkeys(out))
+    base = runs[0].split("@")[0]
+    out = [f"{base}@sigma{s}@smooth5" if s else f"{base}@smooth5" for s in NOISE_SIGMAS]
+    out += [f"{base}@coverage{c}@smooth5" for c in NOISE_COVERAGES]
+    return list(dict.fromkeys(out))
+
+
+def _pct(x) -> str:
+    return "–" if x != x else f"{100 * x:.1f}"
+
+
+def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
+    """A markdown table (and for ``noise`` a PNG) with the paper's numbers beside ours.
+    ``names`` maps each method string to its results key."""
+    meth = results["methods"]
+    lines: list[str] = []
+    if suite == "table1":
+        lines += ["| input (model) | ours short | ours long | ours overall | paper short | paper long |", "|---|---|---|---|---|---|"]
+        for m, key in names.items():
+            if m.startswith("ibvs") or m == "oracle":
+                continue
+            model = meth[key].get("model", "")
+            paper_key = model + ("@smooth5" if "@smooth" in m else "")
+            p = PAPER_TABLE1.get(paper_key, (float("nan"), float("nan")))
+            r = meth[key]
+            lines.append(f"| {key} ({model}) | {_pct(r['success_rate_short'])} | {_pct(r['success_rate_long'])} | "
+                         f"{_pct(r['success_rate'])} | {p[0]} | {p[1]} |")
+    elif suite == "table3":
+        fams = ("textured", "nontextured", "corridor")
+        lines += ["| method | ours textured | ours non-textured | ours corridor | paper textured | paper non-textured | paper corridor |",
+                  "|---|---|---|---|---|---|---|"]
+        for m, key in names.items():
+            r = meth[key]
+            label, paper = PAPER_TABLE3.get(m, (None, None))
+            if label is None and r.get("model") == "lvs":
+                label, paper = PAPER_TABLE3["lvs"]
+            by = r["success_rate_by_family"]
+            ours = [_pct(by[f]["rate"]) if f in by else "–" for f in fams]
+            paper = paper or ("–", "–", "–")
+            lines.append(f"| {label or key} (`{key}`) | " + " | ".join(ours) + " | " + " | ".join(map(str, paper)) + " |")
+    else:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        keys = list(names.values())
+        sig = [meth[k]["success_rate"] for k in keys[: len(NOISE_SIGMAS)]]
+        cov = [meth[k]["success_rate"] for k in keys[len(NOISE_SIGMAS) :]]
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+        ax[0].plot(NOISE_SIGMAS, [100 * s for s in sig], "o-", label="ours")
+        ax[0].plot(NOISE_SIGMAS, PAPER_SIGMA, "s--", label="paper")
+        ax[0].set_xlabel("offset noise sigma [px at the evaluated resolution]")
+        ax[1].plot(NOISE_COVERAGES, [100 * c for c in cov], "o-", label="ours")
+        ax[1].plot(NOISE_COVERAGES, PAPER_COVERAGE, "s--", label="paper")
+        ax[1].set_xlabel("coverage")
+        ax[1].invert_xaxis()
+        for a in ax:
+            a.set_ylabel("success [%]")
+            a.set_ylim(0, 100)
+            a.legend()
+        fig.tight_layout()
+        fig.savefig(out / "noise.png", dpi=90)
+        plt.close(fig)
+        lines += ["| corruption | ours | paper |", "|---|---|---|"]
+        for s, v, p in zip(NOISE_SIGMAS, sig, PAPER_SIGMA):
+            lines.append(f"| sigma {s} px | {_pct(v)} | {p} |")
+        for c, v, p in zip(NOISE_COVERAGES, cov, PAPER_COVERAGE):
+            lines.append(f"| coverage {c} | {_pct(v)} | {p} |")
+    text = "\n".join(lines) + "\n"
+    (out / f"{suite}.md").write_text(text)
+    return text
