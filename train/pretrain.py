@@ -86,18 +86,40 @@ def _latest_checkpoint(run: Path) -> Path | None:
     return ck[-1] if ck else None
 
 
+def save_optimizer(optimizer, path: Path) -> None:
+    """Optimizer state as safetensors (tensors) + its param groups as JSON metadata - no pickle."""
+    from safetensors.torch import save_file
+
+    sd = optimizer.state_dict()
+    tensors = {f"{pid}.{k}": v.detach().cpu().contiguous() for pid, st in sd["state"].items() for k, v in st.items()}
+    save_file(tensors, str(path), metadata={"param_groups": json.dumps(sd["param_groups"])})
+
+
+def load_optimizer(optimizer, path: Path) -> None:
+    from safetensors import safe_open
+
+    state: dict = {}
+    with safe_open(str(path), framework="pt") as f:
+        groups = json.loads(f.metadata()["param_groups"])
+        for g in groups:  # JSON has no tuples
+            if isinstance(g.get("betas"), list):
+                g["betas"] = tuple(g["betas"])
+        for key in f.keys():
+            pid, name = key.split(".", 1)
+            state.setdefault(int(pid), {})[name] = f.get_tensor(key)
+    optimizer.load_state_dict({"state": state, "param_groups": groups})
+
+
 def save_checkpoint(run: Path, model, optimizer, step: int, extra: dict, keep: int = 2) -> Path:
     """Write ``checkpoints/step-N`` under a temporary name, rename it, then refresh the top-level
     ``model.safetensors``; older checkpoints beyond ``keep`` are removed."""
-    import torch
-
     from train.models import save_model
 
     final = run / "checkpoints" / f"step-{step:07d}"
     tmp = final.with_name(final.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     save_model(model, tmp, extra)
-    torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+    save_optimizer(optimizer, tmp / "optimizer.safetensors")
     _write_json_atomic(tmp / "state.json", {"step": step})
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
@@ -108,12 +130,11 @@ def save_checkpoint(run: Path, model, optimizer, step: int, extra: dict, keep: i
 
 
 def load_checkpoint(ckpt: Path, model, optimizer) -> int:
-    import torch
     from safetensors.torch import load_file
 
     try:
         model.load_state_dict(load_file(str(ckpt / "model.safetensors")))
-        optimizer.load_state_dict(torch.load(ckpt / "optimizer.pt", weights_only=True))
+        load_optimizer(optimizer, ckpt / "optimizer.safetensors")
         return int(json.loads((ckpt / "state.json").read_text())["step"])
     except Exception as e:
         raise UserError(f"checkpoint {ckpt} is corrupt ({type(e).__name__}); delete it to resume from the one before, or use a new --out") from None
