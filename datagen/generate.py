@@ -169,7 +169,6 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lvs.controllers import Oracle
-    from lvs.env import ServoNavEnv
 
     final = cfg.work / _shard_name(k)
     tmp = cfg.work / (_shard_name(k) + ".tmp")

@@ -126,7 +126,7 @@ class PolicyController:
     def act(self, observation: dict, info: dict) -> int:
         import torch
 
-        from train.data import _images, correspondence_input
+        from train.data import image_input, correspondence_input
 
         rgb = observation["rgb"][None]
         views = []
@@ -135,11 +135,11 @@ class PolicyController:
                 cmap = self.source.apply(observation, self.rng)[None]
                 views.append(correspondence_input(cmap, self.cfg.resolution, self.cfg.use_valid_mask))
             elif name == "rgb":
-                views.append(_images(rgb))
+                views.append(image_input(rgb))
             elif name in ("goal_rgb", "next_rgb"):  # inverse dynamics as a policy: "which action leads to I_g"
-                views.append(_images(observation["goal_rgb"][None]))
+                views.append(image_input(observation["goal_rgb"][None]))
             elif name == "prev_rgb":
-                views.append(_images(self._prev if self._prev is not None else rgb))
+                views.append(image_input(self._prev if self._prev is not None else rgb))
         self._prev = rgb
         if self.cfg.name == "locomotion":
             views = [torch.cat(views, 1)]

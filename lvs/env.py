@@ -81,6 +81,7 @@ class ServoNavEnv(gym.Env):
         self.action_space = spaces.Discrete(NUM_ACTIONS)
         self.episode: Episode | None = None
         self.world: World | None = None
+        self._goal_view = None
 
     # ------------------------------------------------------------------ worlds
     def world_for(self, sid: str) -> World:
@@ -107,13 +108,14 @@ class ServoNavEnv(gym.Env):
             if goal is None:
                 self.rejections[why] += 1
                 continue
-            _, dg = world.render(goal)
+            grgb, dg = world.render(goal)
             _, ds = world.render(start)
             ov = overlap(correspondence_map(ds, start, dg, goal, world.intrinsics))
             if ov < need:
                 self.rejections["low_overlap"] += 1
                 continue
             self.rejections["accepted"] += 1
+            self._goal_view = (sid, goal, grgb, dg)  # reset() reuses it instead of rendering again
             return Episode(sid, start, goal, overlap_px=ov, d_init=d_polar(start, goal))
         raise RuntimeError(f"no valid episode after {self.max_sample_tries} tries in {self.scene_ids}")
 
@@ -128,7 +130,12 @@ class ServoNavEnv(gym.Env):
         self.world = self.world_for(ep.scene)
         self.pose = tuple(float(v) for v in ep.start_pose)
         self.goal = tuple(float(v) for v in ep.goal_pose)
-        self.goal_rgb, self.goal_depth = self.world.render(self.goal)
+        cached = self._goal_view
+        if cached is not None and cached[0] == ep.scene and tuple(cached[1]) == self.goal:
+            self.goal_rgb, self.goal_depth = cached[2], cached[3]
+        else:
+            self.goal_rgb, self.goal_depth = self.world.render(self.goal)
+        self._goal_view = None
         self.steps = 0
         self.d_init = self._dist_fn(self.pose, self.goal)
         self._d = self.d_init

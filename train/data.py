@@ -161,7 +161,7 @@ class TrainData:
         return np.arange(len(self))
 
 
-def _images(x: np.ndarray):
+def image_input(x: np.ndarray):
     import torch
 
     t = torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
@@ -203,14 +203,14 @@ def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
         if name == "correspondence":
             out.append(correspondence_input(data.corr[idx], data.resolution, cfg.use_valid_mask))
         elif name == "rgb":
-            out.append(_images(data.rgb[idx]))
+            out.append(image_input(data.rgb[idx]))
         elif name == "goal_rgb":
-            out.append(_images(data.goal_rgb[data.goal_of[idx]]))
+            out.append(image_input(data.goal_rgb[data.goal_of[idx]]))
         elif name == "next_rgb":
-            out.append(_images(data.rgb[idx + 1]))
+            out.append(image_input(data.rgb[idx + 1]))
         elif name == "prev_rgb":
             prev = np.where(data.frame[idx] > 0, idx - 1, idx)
-            out.append(_images(data.rgb[prev]))
+            out.append(image_input(data.rgb[prev]))
     if cfg.name == "locomotion":
         return [torch.cat(out, 1)]
     return out
