@@ -34,6 +34,7 @@ from lvs import __version__
 from lvs import features as F
 from lvs.camera import CAMERA_HEIGHT, check_resolution
 from lvs.errors import UserError
+from lvs.proc import die_with_parent
 from lvs.geometry import ACTIONS, DEFAULT_MAX_STEPS, d_polar, range_class
 from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
 
@@ -224,20 +225,9 @@ def _worker_env(cfg: DatagenConfig):
     return _ENV
 
 
-def _die_with_parent() -> None:
-    """Linux: a worker gets SIGKILL when the parent dies, so a killed run leaves no orphan writers."""
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:  # pragma: no cover - not Linux
-        pass
-
-
 def _init_worker(q) -> None:
     global _QUEUE
-    _die_with_parent()
+    die_with_parent()
     _quiet_libraries()
     _QUEUE = q
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from eval.ibvs import DEPTHS, FEATURES, IBVS
-from eval.metrics import summarize
+from lvs.metrics import summarize
 from lvs.controllers import Oracle
 from lvs.episodes import Episode
 from lvs.errors import UserError

@@ -70,3 +70,110 @@ def bench_pretrain(dataset=None, batch: int = 128, reps: int = 3) -> dict:
                 "ratio": round(load / consume, 2),
             }
     return out
+
+
+def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last: bool, compile: bool) -> float:
+    """Median ms of one full DQN update (target + double-DQN passes, Huber, clamp, RMSprop)."""
+    import torch
+
+    from train.data import ONLINE_ARRAYS
+    from train.finetune import FinetuneConfig, QFunction, dqn_update
+    from train.models import ModelConfig, build_model
+
+    cfg = FinetuneConfig(out="/nonexistent", model="lvs", batch_size=batch, learning_starts=batch)
+    model, target = build_model(ModelConfig(resolution=resolution)), build_model(ModelConfig(resolution=resolution))
+    target.load_state_dict(model.state_dict())
+    target.eval()
+    cb = batch if compile else None
+    q, qt = QFunction(model, amp, channels_last, "cpu", cb), QFunction(target, amp, channels_last, "cpu", cb)
+    params = list(model.parameters())
+    opt = torch.optim.RMSprop(params, lr=cfg.lr)
+    rng = np.random.default_rng(0)
+
+    def arrays():
+        c = rng.normal(0, 8, (batch, resolution, resolution, 3)).astype(ONLINE_ARRAYS["corr"][0])
+        c[..., 2] = 1
+        return {"corr": c}
+
+    b = (arrays(), rng.integers(0, 7, batch), rng.random(batch, dtype=np.float32) * 0.1, rng.random(batch) < 0.1, arrays())
+    warm = 3 if compile else 1
+    times = []
+    for i in range(reps + warm):
+        t0 = time.perf_counter()
+        dqn_update(q, qt, opt, params, b, cfg)
+        if i >= warm:
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, compile: bool = True) -> dict:
+    """Finetune figures: the collector's env steps/s (epsilon-greedy act + env step + storing the
+    observation in the replay buffer, no updates) beside the bare render fps of the same poses,
+    interleaved; ms per DQN update at batch 128 for each CPU variant tried (float32, channels-last,
+    + bfloat16 autocast, + torch.compile); the extrapolated hours of the paper's 50k updates."""
+    import torch
+
+    from train.data import ONLINE_ARRAYS
+    from train.finetune import QFunction, ReplayBuffer
+    from train.models import ModelConfig, build_model
+
+    from lvs.sim import World
+    from lvs.scenes import default_scene_ids, load_scene
+    from train.finetune import EnvWorker, FinetuneConfig, _env_kwargs
+
+    # the training path: the env in its worker process, acting and storing in this one
+    cfg = FinetuneConfig(out="/nonexistent", model="lvs", max_steps=50)
+    env = EnvWorker(_env_kwargs(cfg, resolution), "lvs", 0, 0)
+    world = World(load_scene(default_scene_ids("train")[0]), resolution)  # bare render, same process as before
+    model = build_model(ModelConfig(resolution=resolution)).eval()
+    q = QFunction(model, True, True, "cpu")
+    buf = ReplayBuffer(4096, {"corr": ((resolution, resolution, 3), ONLINE_ARRAYS["corr"][0])})
+    rng = np.random.default_rng(0)
+    k = 0
+    env.send("reset", k)
+    arr, info = env.recv()
+    buf.start(arr)
+    pose = world.scene.sample_free_pose(rng, 0.3)
+    step_s, render_s = [], []
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        if rng.random() < 0.3:
+            a = int(rng.integers(7))
+        else:
+            with torch.no_grad():
+                a = int(q({"corr": arr["corr"][None]})[0].argmax())
+        env.send("step", a)
+        arr, r, term, trunc, info = env.recv()
+        buf.add(a, r, term, arr)
+        t1 = time.perf_counter()
+        world.render(pose)
+        render_s.append(time.perf_counter() - t1)
+        step_s.append(t1 - t0)
+        if term or trunc:
+            k += 1
+            env.send("reset", k)
+            arr, info = env.recv()
+            buf.start(arr)
+            pose = world.scene.sample_free_pose(rng, 0.3)
+    env.close()
+    world.close()
+    step_med, render_med = float(np.median(step_s)), float(np.median(render_s))
+    out = {
+        f"collector_env_steps_per_s_{resolution}": round(1.0 / step_med, 1),
+        f"render_fps_{resolution}": round(1.0 / render_med, 1),
+        f"collector_over_render_{resolution}": round(render_med / step_med, 3),
+        "torch_threads": torch.get_num_threads(),
+    }
+    variants = [("float32", False, False, False), ("channels_last", False, True, False), ("channels_last_bf16", True, True, False)]
+    if compile:
+        variants.append(("channels_last_bf16_compile", True, True, True))
+    for name, amp, cl, comp in variants:
+        out[f"update_ms_{resolution}_{name}"] = round(_update_ms(resolution, 128, reps, amp, cl, comp), 1)
+    best = out[f"update_ms_{resolution}_{variants[-1][0]}"]
+    out["default_variant"] = variants[-1][0]
+    # the env steps in a worker while the learner updates, so an update costs the larger of the two
+    per_update_s = max(best / 1e3, step_med)
+    out["paper_50k_updates_hours"] = round(50000 * per_update_s / 3600, 2)
+    out["paper_50k_updates_hours_float32"] = round(50000 * max(out[f"update_ms_{resolution}_float32"] / 1e3, step_med) / 3600, 2)
+    return out

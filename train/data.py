@@ -214,3 +214,37 @@ def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
     if cfg.name == "locomotion":
         return [torch.cat(out, 1)]
     return out
+
+
+# ---------------------------------------------------------------------------- online (finetune) inputs
+#: what the replay buffer keeps per frame for each model: name -> (numpy dtype, channels)
+ONLINE_ARRAYS = {"corr": (np.float16, 3), "rgb": (np.uint8, 3), "goal_rgb": (np.uint8, 3)}
+
+
+def online_arrays(model_name: str) -> tuple[str, ...]:
+    """The per-frame arrays an online learner stores for ``model_name``. The goal image stands in for
+    ``next_rgb`` (inverse dynamics as a policy: "which action leads to I_g")."""
+    if model_name == "lvs":
+        return ("corr",)
+    if model_name in ("siamese", "inverse-dynamics"):
+        return ("rgb", "goal_rgb")
+    raise ValueError(f"model {model_name!r} has no online (single-frame) form; use lvs, siamese or inverse-dynamics")
+
+
+def observation_arrays(obs: dict, model_name: str, smooth: int = 0) -> dict:
+    """One env observation -> the arrays of :func:`online_arrays` (correspondence optionally smoothed)."""
+    out = {}
+    for k in online_arrays(model_name):
+        if k == "corr":
+            c = obs["correspondence"]
+            out[k] = (smooth_map(c, smooth) if smooth > 1 else c).astype(np.float16)
+        else:
+            out[k] = obs[k]
+    return out
+
+
+def array_views(arrays: dict, cfg) -> list:
+    """Batched arrays of :func:`online_arrays` -> the model's input tensors."""
+    if cfg.name == "lvs":
+        return [correspondence_input(arrays["corr"], cfg.resolution, cfg.use_valid_mask)]
+    return [image_input(arrays["rgb"]), image_input(arrays["goal_rgb"])]

@@ -77,7 +77,7 @@ def benchmark(
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
 ) -> None:
-    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes."""
+    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates."""
     from lvs.bench import bench_env, bench_world
 
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
@@ -91,6 +91,9 @@ def benchmark(
         from train.bench import bench_pretrain
 
         res["pretrain"] = bench_pretrain(None)
+    from train.bench import bench_finetune
+
+    res["finetune"] = bench_finetune(seconds=max(seconds, 3.0))
     text = json.dumps(res, indent=2)
     typer.echo(text)
     if out is not None:
@@ -159,6 +162,61 @@ def pretrain(
         dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
         batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, smooth=smooth,
         use_valid_mask=valid_mask, augment=augment, eval_every=eval_every, checkpoint_every=checkpoint_every,
+    )
+    try:
+        typer.echo(str(run(cfg)))
+    except Diverged as e:
+        print(f"lvs: stopped: {e}", file=sys.stderr)
+        raise typer.Exit(3) from None
+
+
+@app.command()
+def finetune(
+    out: Annotated[Path, typer.Option(help="Run folder (rerun the same command to resume after an interruption).")],
+    init: Annotated[Optional[Path], typer.Option(help="Start from this lvs pretrain (or finetune) run.")] = None,
+    model: Annotated[Optional[str], typer.Option(help="Start from scratch with this model (lvs, siamese, inverse-dynamics) instead of --init.")] = None,
+    steps: Annotated[int, typer.Option(help="DQN updates (one per environment step after --learning-starts); a rerun with more extends the run.")] = 20000,
+    val: Annotated[Optional[Path], typer.Option(help="Test-split dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/.")] = None,
+    reward: Annotated[str, typer.Option(help="dist-minimize (the paper's) or progress (Sadeghi's).")] = "dist-minimize",
+    distance: Annotated[str, typer.Option(help="Distance the reward uses: polar (d_polar) or pose (LaValle).")] = "polar",
+    success_bonus: Annotated[float, typer.Option(help="Reward added on success (the authors' code used 50; off by default).")] = 0.0,
+    resolution: Annotated[Optional[int], typer.Option(help="Image size from scratch (64, 128, 256); with --init it must match the run.")] = None,
+    batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 128,
+    lr: Annotated[float, typer.Option(help="RMSprop learning rate.")] = 1e-5,
+    gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.97,
+    buffer_size: Annotated[int, typer.Option(help="Replay buffer capacity in frames (about 100 kB each at 128x128).")] = 50000,
+    learning_starts: Annotated[int, typer.Option(help="Environment steps collected before the first update (and after a resume).")] = 1000,
+    target_update: Annotated[int, typer.Option(help="Episodes between hard target-network copies (the authors: 10 goal images).")] = 10,
+    tau: Annotated[float, typer.Option(help="Polyak factor per update; 1 = hard copies every --target-update episodes.")] = 1.0,
+    double: Annotated[bool, typer.Option(help="Double DQN targets (online net picks a', target net scores it).")] = True,
+    eps_start: Annotated[Optional[float], typer.Option(help="Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init.")] = None,
+    eps_end: Annotated[float, typer.Option(help="Final epsilon.")] = 0.05,
+    eps_decay: Annotated[float, typer.Option(help="Epsilon time constant in environment steps: eps_end + (eps_start - eps_end) exp(-t / eps_decay).")] = 10000.0,
+    freeze_encoder: Annotated[bool, typer.Option("--freeze-encoder", help="Train only the action head (the inverse-dynamics baseline).")] = False,
+    calibrate_head: Annotated[bool, typer.Option(help="With --init: rescale the pretrained logits to the returns' scale before the first update (argmax kept).")] = True,
+    smooth: Annotated[Optional[int], typer.Option(help="Averaging filter on the correspondence map. Default: the init run's (0 from scratch).")] = None,
+    eval_every: Annotated[int, typer.Option(help="Updates between test evaluations.")] = 1000,
+    eval_episodes: Annotated[Optional[int], typer.Option(help="Evaluate on only the first N --val episodes.")] = None,
+    checkpoint_every: Annotated[int, typer.Option(help="Updates between checkpoints.")] = 1000,
+    scene: Annotated[Optional[list[str]], typer.Option(help="Training scene id (repeatable). Default: the train split's scenes.")] = None,
+    workers: Annotated[int, typer.Option(help="Env worker processes, each stepping its own episode while the learner updates; 0 runs the env in the learner's process.")] = 2,
+    amp: Annotated[bool, typer.Option(help="bfloat16 autocast of the encoder on the CPU (head and loss stay float32).")] = True,
+    compile: Annotated[bool, typer.Option(help="torch.compile the encoder for the minibatch passes (about a minute to compile, then ~1.4x faster updates).")] = True,
+    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads of the learner (default: torch's choice).")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, exploration, episodes and minibatches.")] = 0,
+) -> None:
+    """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best test success), metrics.jsonl, TensorBoard and learning_curve.png."""
+    from train.finetune import FinetuneConfig, run
+    from train.pretrain import Diverged
+
+    cfg = FinetuneConfig(
+        out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
+        resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
+        learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
+        eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, smooth=smooth,
+        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
+        workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )
     try:
         typer.echo(str(run(cfg)))
