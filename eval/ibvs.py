@@ -24,8 +24,10 @@ longer overlap) - the episode then ends, a failure unless the robot is already w
 from __future__ import annotations
 
 import math
+import zlib
 
 import cv2
+
 import numpy as np
 
 from lvs.camera import Intrinsics
@@ -87,7 +89,11 @@ class IBVS:
         self.values = np.zeros(len(HEADING_OFFSETS), dtype=np.float32)
 
     def reset(self, episode) -> None:
-        self.rng = np.random.default_rng([self.seed, abs(hash(episode.scene)) % (2**31)])
+        self.rng = np.random.default_rng([self.seed, zlib.crc32(episode.scene.encode())])  # hash() is salted per process
+        self.reset_goal()
+
+    def reset_goal(self) -> None:
+        """Forget the goal image's keypoints (detected once per goal)."""
         self._goal_kp = None
 
     # ------------------------------------------------------------------ features

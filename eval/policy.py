@@ -20,7 +20,15 @@ class CorrespondenceSource:
     smooth: int = 0  # averaging filter size (0 = off)
     sigma: float = 0.0  # Gaussian offset noise, px
     coverage: float = 1.0  # probability that a correspondence is kept
-    estimate: str = "gt"  # gt | dis
+    estimate: str = "gt"  # gt | dis | sift
+
+    def __post_init__(self):
+        self._sift = None
+
+    def reset(self) -> None:
+        """A new episode (a new goal image)."""
+        if self._sift is not None:
+            self._sift.reset_goal()
 
     @classmethod
     def parse(cls, opts: list[str]) -> "CorrespondenceSource":
@@ -34,12 +42,12 @@ class CorrespondenceSource:
                     src.sigma = float(o[5:])
                 elif o.startswith("coverage"):
                     src.coverage = float(o[8:])
-                elif o in ("dis", "gt"):
+                elif o in ("dis", "sift", "gt"):
                     src.estimate = o
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP or @dis") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis or @sift") from None
         return src
 
     @property
@@ -56,6 +64,14 @@ class CorrespondenceSource:
     def apply(self, obs: dict, rng: np.random.Generator) -> np.ndarray:
         if self.estimate == "dis":
             cmap = dis_correspondence(obs["rgb"], obs["goal_rgb"])
+        elif self.estimate == "sift":
+            if self._sift is None:
+                from eval.ibvs import IBVS
+
+                self._sift = IBVS("sift", "gtdepth")
+                self._sift.reset_goal()
+            cur, goal = self._sift.matches(obs)  # SIFT, ratio test, epipolar RANSAC (as IBVS-SIFT)
+            cmap = densify_matches(cur, goal, obs["rgb"].shape[:2])
         else:
             cmap = obs["correspondence"]
         if self.sigma:
@@ -93,6 +109,30 @@ def dis_correspondence(rgb: np.ndarray, goal_rgb: np.ndarray, max_fb_px: float =
     return out
 
 
+def densify_matches(cur: np.ndarray, goal: np.ndarray, shape: tuple[int, int], radius_frac: float = 1 / 8) -> np.ndarray:
+    """A dense correspondence map from sparse matches (``cur`` -> ``goal`` pixel positions): every
+    pixel takes the offset of its nearest match (OpenCV's labelled distance transform), valid within
+    ``radius_frac`` of the image width of that match."""
+    h, w = shape
+    out = np.zeros((h, w, 3), np.float32)
+    if len(cur) == 0:
+        return out
+    ui = np.clip(np.round(cur[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.round(cur[:, 1]).astype(int), 0, h - 1)
+    seeds = np.full((h, w), 255, np.uint8)
+    seeds[vi, ui] = 0
+    dist, labels = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(labels.max()) + 1, np.int64)
+    lut[labels[vi, ui]] = np.arange(len(cur))  # label of each seed pixel -> its match
+    m = lut[labels]
+    off = (goal - cur).astype(np.float32)
+    valid = dist <= radius_frac * w
+    out[..., 0] = np.where(valid, off[m, 0], 0)
+    out[..., 1] = np.where(valid, off[m, 1], 0)
+    out[..., 2] = valid
+    return out
+
+
 class PolicyController:
     """Greedy policy of a trained network (argmax of its 7 outputs)."""
 
@@ -121,6 +161,7 @@ class PolicyController:
 
     def reset(self, episode) -> None:
         self._prev = None
+        self.source.reset()
         self.rng = np.random.default_rng([self.seed, *[int(abs(x) * 1000) for x in episode.start_pose]])
 
     def act(self, observation: dict, info: dict) -> int:
@@ -133,6 +174,7 @@ class PolicyController:
         for name in self.cfg.inputs:
             if name == "correspondence":
                 cmap = self.source.apply(observation, self.rng)[None]
+                self.last_correspondence = cmap[0]  # what the policy saw (for videos)
                 views.append(correspondence_input(cmap, self.cfg.resolution, self.cfg.use_valid_mask))
             elif name == "rgb":
                 views.append(image_input(rgb))

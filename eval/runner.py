@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import sys
 import time
@@ -26,7 +27,7 @@ IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 METHOD_HELP = (
     "oracle | ibvs (= ibvs-gt4-gtdepth) | ibvs-FEATURES-DEPTH with FEATURES in "
     + ", ".join(FEATURES) + " and DEPTH in " + ", ".join(DEPTHS)
-    + " | a run directory (lvs pretrain), optionally with correspondence options RUN@smoothK@sigmaPX@coverageP@dis"
+    + " | a run directory (lvs pretrain), optionally with correspondence options RUN@smoothK@sigmaPX@coverageP@dis@sift"
 )
 
 
@@ -61,6 +62,7 @@ class EvalConfig:
     seed: int = 0
     overwrite: bool = False
     suite: str | None = None
+    video: int = 0  # record the first N episodes of every method as videos/<method>.mp4
 
     def __post_init__(self):
         self.dataset, self.out = Path(self.dataset), Path(self.out)
@@ -70,6 +72,8 @@ class EvalConfig:
             self.methods = expand(self.suite, list(self.methods))
         if not self.methods:
             raise UserError("give at least one --method (see lvs eval --help)")
+        if self.video < 0:
+            raise UserError(f"--video must be 0 or more episodes, got {self.video}")
         if self.episodes is not None and self.episodes <= 0:
             raise UserError(f"--episodes must be positive, got {self.episodes}")
 
@@ -107,12 +111,23 @@ def run(cfg: EvalConfig) -> dict:
     env = ServoNavEnv(scenes=sorted({e.scene for e in episodes}), resolution=res, max_steps=int(meta["max_steps"]))
     results = {"methods": {}, "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
                "resolution": res, "episodes": len(episodes)}
-    rows, records_by = [], {}
+    rows, records_by, videos = [], {}, {}
     for name, ctrl in zip(names, controllers):
         recs = []
         t0 = time.perf_counter()
+        recorder = None
+        if cfg.video:
+            from eval.video import EpisodeRecorder
+
+            recorder = EpisodeRecorder(Path(videos.setdefault(name, f"videos/{name.replace('/', '_')}.mp4")))
         for i, ep in enumerate(tqdm(episodes, desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)):
-            rec = run_episode(env, ctrl, ep)
+            hook = None
+            if recorder is not None and i < cfg.video:
+                recorder.caption = f"{name}  episode {i} ({ep.scene}, {ep.range})"
+                hook = recorder.on_step
+            rec = run_episode(env, ctrl, ep, on_step=hook)
+            if hook is not None:
+                recorder.end_episode()
             recs.append(rec)
             rows.append({"method": name, "episode": i, "scene": ep.scene, "range": ep.range, "success": int(rec.success),
                          "collision": int(rec.collision), "stopped": int(rec.stopped), "steps": rec.steps,
@@ -125,10 +140,22 @@ def run(cfg: EvalConfig) -> dict:
         summary["seconds"] = round(time.perf_counter() - t0, 1)
         results["methods"][name] = summary
         records_by[name] = recs
+        if recorder is not None:
+            # written beside --out (which may hold old results until the end), moved in at the end
+            recorder.path = cfg.out.parent / f".{cfg.out.name}.videos-tmp" / recorder.path.name
+            recorder.close()
     env.close()
     if cfg.out.exists() and cfg.overwrite:
         shutil.rmtree(cfg.out)
     cfg.out.mkdir(parents=True, exist_ok=True)
+    if videos:
+        (cfg.out / "videos").mkdir(exist_ok=True)
+        for name, rel in videos.items():
+            src = cfg.out.parent / f".{cfg.out.name}.videos-tmp" / Path(rel).name
+            if src.exists():
+                os.replace(src, cfg.out / rel)
+                results["methods"][name]["video"] = rel
+        shutil.rmtree(cfg.out.parent / f".{cfg.out.name}.videos-tmp", ignore_errors=True)
     (cfg.out / "results.json").write_text(json.dumps(results, indent=1))
     with open(cfg.out / "episodes.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

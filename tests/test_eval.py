@@ -120,10 +120,21 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
                              checkpoint_every=2))
     out = tmp_path / "res"
     r = _lvs("eval", "--dataset", eval_dataset, "--out", out, "--episodes", 3, "--method", run_dir,
-             "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method", sib)
+             "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method",
+             f"{run_dir}@sift", "--method", sib, "--video", 2)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((out / "results.json").read_text())
-    assert set(res["methods"]) == {"lvs64", "lvs64@sigma4@coverage0.8@smooth5", "lvs64@dis", "loco64"}
+    assert set(res["methods"]) == {"lvs64", "lvs64@sigma4@coverage0.8@smooth5", "lvs64@dis", "lvs64@sift", "loco64"}
+    # the Figure-1 style video: one frame per step of the first 2 episodes (+ 4 held frames each)
+    import av
+
+    with av.open(str(out / res["methods"]["lvs64"]["video"])) as v:
+        n_frames = sum(1 for _ in v.decode(video=0))
+    import csv
+
+    with open(out / "episodes.csv") as f:
+        steps = sum(int(r_["steps"]) for r_ in csv.DictReader(f) if r_["method"] == "lvs64" and int(r_["episode"]) < 2)
+    assert n_frames == steps + 2 * 4
     assert all(m["episodes"] == 3 for m in res["methods"].values())
     r = _lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", f"{run_dir}@blur3")
     assert r.returncode == 2 and "@blur3" in r.stderr
@@ -149,6 +160,31 @@ def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
         errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
     world.close()
     assert max(errs) < 1.5, errs
+
+
+def test_sift_densified_correspondence_agrees_with_ground_truth(textured_scene):
+    from eval.policy import CorrespondenceSource
+    from lvs.correspondence import correspondence_map
+    from lvs.sim import World
+
+    world = World(textured_scene, 128)
+    rng = np.random.default_rng(5)
+    src = CorrespondenceSource.parse(["sift"])
+    errs, cover = [], []
+    for _ in range(3):
+        start = textured_scene.sample_free_pose(rng, 0.6)
+        goal = step_pose(step_pose(start, 3), 4)
+        rgb, d = world.render(start)
+        grgb, gd = world.render(goal)
+        gt = correspondence_map(d, start, gd, goal, world.intrinsics)
+        src.reset()
+        est = src.apply({"rgb": rgb, "goal_rgb": grgb, "correspondence": gt * np.nan}, rng)  # never reads GT
+        both = (gt[..., 2] > 0) & (est[..., 2] > 0)
+        cover.append(both.mean())
+        errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
+    world.close()
+    assert min(cover) > 0.1, cover
+    assert max(errs) < 4.0, errs  # nearest-match offsets: coarser than dense flow, far below a wrong match
 
 
 def test_eval_help_lists_every_variant():

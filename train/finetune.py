@@ -10,9 +10,10 @@ The parts (after the paper, the authors' code, SB3 and CleanRL):
 - epsilon-greedy with the authors' schedule ``eps_end + (eps_start - eps_end) exp(-t / eps_decay)``;
 - Huber loss, gradients clamped to +-``grad_clip`` (the authors), optional double DQN (on by default);
 - RMSprop lr 1e-5, batch 128, gamma 0.97, buffer 50k, one update per environment step;
-- when starting from a pretrained run, the action head is *calibrated* before the first update: its
-  logits are mapped by an affine, argmax-preserving transform onto the scale of the Monte-Carlo
-  returns in the buffer, so the DQN starts from the pretrained policy instead of unlearning logits;
+- when starting from a pretrained run, the action head is *calibrated* before the first update: a
+  fixed affine map ``Q = s * logits + c`` (argmax-preserving, ``s`` and ``c`` fitted to the buffer's
+  Monte-Carlo returns and kept in ``config.json``) puts the pretrained logits on the scale of the
+  returns, so the DQN starts from the pretrained policy instead of unlearning logits;
 - the environment steps in a worker process while the learner updates (both cores busy), and the
   encoder runs in bfloat16 autocast with channels-last tensors (the head and the loss stay float32).
 
@@ -326,6 +327,7 @@ class QFunction:
         self.model.to(memory_format=self.mf)
         self.compile_batch = compile_batch
         self._compiled = None
+        self.scale, self.offset = 1.0, 0.0  # fixed output map Q = scale * head + offset (see calibrate_head)
         if compile_batch:
             self._compiled = torch.compile(self.model.encoder, dynamic=False)
 
@@ -354,7 +356,8 @@ class QFunction:
                 z = enc(views[0])
             else:
                 z = torch.cat(enc(torch.cat(views, 0)).split(n, 0), 1)  # shared encoder, one pass
-        return self.model.head(z.float())
+        out = self.model.head(z.float())
+        return out if (self.scale == 1.0 and self.offset == 0.0) else out * self.scale + self.offset
 
 
 class GreedyQ:
@@ -417,32 +420,36 @@ def dqn_update(q: QFunction, qt: QFunction, opt, params, batch, cfg: FinetuneCon
 
 
 def calibrate_head(model, q: QFunction, buffer: ReplayBuffer, gamma: float, rng, n: int = 1024) -> dict:
-    """Map the head's outputs ``l`` to ``s * (l - mean_a l) + c`` (argmax unchanged), fitting ``s``
-    and ``c`` by least squares of the Monte-Carlo returns of the buffer's transitions on the centred
-    logit of the action taken. ``s`` is kept in [1e-3, 1] (logits and returns are noisy)."""
+    """Centre the head's outputs over the actions (argmax unchanged) and set the Q-function's fixed
+    output map ``Q = s * head + c``, fitting ``s`` and ``c`` by least squares of the Monte-Carlo
+    returns of the buffer's transitions on the centred output of the action taken (``s`` kept in
+    [1e-3, 1]: logits and returns are noisy). The head keeps its trained scale, so RMSprop's
+    normalised steps move the pretrained ranking of actions as gently as they move any weight -
+    scaling the weights down instead made the same steps ~1/s times larger relative to them, and
+    the pretrained policy was lost within a thousand updates."""
     import torch
 
     g = buffer.episode_returns(gamma)
     idx = np.flatnonzero(buffer.valid & np.isfinite(g))
     idx = rng.choice(idx, size=min(n, len(idx)), replace=False)
     arrays = {k: a[idx] for k, a in buffer.obs.items()}
+    with torch.no_grad():
+        w, b = model.head.weight, model.head.bias
+        w.sub_(w.mean(0, keepdim=True))
+        b.sub_(b.mean())
     was = model.training
     model.eval()
+    q.scale, q.offset = 1.0, 0.0
     with torch.no_grad():
         logits = torch.cat([q({k: a[i:i + 256] for k, a in arrays.items()}) for i in range(0, len(idx), 256)]).cpu().numpy()
     model.train(was)
-    centred = logits - logits.mean(1, keepdims=True)
-    x = centred[np.arange(len(idx)), buffer.action[idx]]
+    x = logits[np.arange(len(idx)), buffer.action[idx]]
     y = g[idx]
     vx = float(np.var(x))
     s = float(np.cov(x, y, bias=True)[0, 1] / vx) if vx > 1e-12 else 1e-3
     s = float(np.clip(s, 1e-3, 1.0))
     c = float(np.mean(y) - s * np.mean(x))
-    with torch.no_grad():
-        w, b = model.head.weight, model.head.bias
-        w.sub_(w.mean(0, keepdim=True)).mul_(s)
-        b.sub_(b.mean()).mul_(s).add_(c)
-    return {"calibration_scale": s, "calibration_offset": c, "calibration_samples": int(len(idx))}
+    return {"q_scale": s, "q_offset": c, "calibration_samples": int(len(idx))}
 
 
 # ---------------------------------------------------------------------------- run directory
@@ -666,8 +673,20 @@ def run(cfg: FinetuneConfig) -> Path:
         p.requires_grad_(False)
 
     state = {"updates": 0, "env_steps": 0, "episodes": 0, "best_success": -1.0, "calibrated": init_model is None or not cfg.calibrate_head}
+    loaded = False
     if resuming and (ck := _latest_checkpoint(run_dir)) is not None:
         state = _load_checkpoint(ck, model, target, opt)
+        loaded = True
+        qt.scale, qt.offset = q.scale, q.offset = state.get("q_scale", 1.0), state.get("q_offset", 0.0)
+        if "q_scale" in state:
+            full_cfg["q_scale"], full_cfg["q_offset"] = state["q_scale"], state["q_offset"]
+    if resuming and (run_dir / "metrics.jsonl").exists():
+        # rows a killed run wrote after its last checkpoint are redone by this one: drop them
+        rows = (run_dir / "metrics.jsonl").read_text().splitlines()
+        keep = [r for r in rows if loaded and r.strip() and json.loads(r).get("updates", 0) <= state["updates"]]
+        tmp = run_dir / "metrics.jsonl.tmp"
+        tmp.write_text("".join(r + "\n" for r in keep))
+        os.replace(tmp, run_dir / "metrics.jsonl")
     names = online_arrays(mcfg.name)
 
     from torch.utils.tensorboard import SummaryWriter
@@ -701,7 +720,7 @@ def run(cfg: FinetuneConfig) -> Path:
         log(row)
         return r
 
-    if episodes and state["updates"] == 0 and not resuming:
+    if episodes and not loaded:
         r0 = run_eval()  # the starting policy (pretrained or random), before any update
         print(f"lvs: before finetune: test success {r0['success_rate']:.1%} (short {r0['success_rate_short']:.1%}, "
               f"long {r0['success_rate_long']:.1%})", file=sys.stderr)
@@ -779,6 +798,9 @@ def run(cfg: FinetuneConfig) -> Path:
                 c = calibrate_head(model, q, buf, cfg.gamma, np.random.default_rng([cfg.seed, 13]))
                 target.load_state_dict(model.state_dict())
                 state["calibrated"] = True
+                state["q_scale"], state["q_offset"] = c["q_scale"], c["q_offset"]
+                qt.scale, qt.offset = q.scale, q.offset = c["q_scale"], c["q_offset"]
+                full_cfg["q_scale"], full_cfg["q_offset"] = c["q_scale"], c["q_offset"]
                 log({"updates": state["updates"], "env_steps": state["env_steps"], **c})
             if state["env_steps"] % cfg.train_freq:
                 continue

@@ -243,6 +243,7 @@ def evaluate(
     episodes: Annotated[Optional[int], typer.Option(help="Use only the first N episodes.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of noisy depth / corrupted correspondence.")] = 0,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace earlier results in --out.")] = False,
+    video: Annotated[int, typer.Option(help="Record the first N episodes of every method as videos/METHOD.mp4: current view, goal view, coloured correspondence and the action values (the paper's Figure 1).")] = 0,
     suite: Annotated[
         Optional[str],
         typer.Option(help="table1 (perception inputs: give the pretrain runs), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given); the paper's figures are printed beside ours."),
@@ -252,7 +253,7 @@ def evaluate(
     from eval.runner import EvalConfig, run
 
     cfg = EvalConfig(dataset=dataset, out=out, methods=list(method), episodes=episodes, seed=seed, overwrite=overwrite,
-                     suite=suite)
+                     suite=suite, video=video)
     run(cfg)
     typer.echo((out / "results.md").read_text(), nl=False)
 
@@ -260,13 +261,15 @@ def evaluate(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
+    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train and test datasets, a pretrained lvs policy, and an evaluation against the oracle and IBVS on the held-out episodes. Rerunning reuses the datasets and resumes the run."""
+    """Run the pipeline at a small scale: scene previews, train and test datasets, a pretrained lvs policy, its DQN finetune, and an evaluation against the oracle and IBVS on the held-out episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
     from datagen.generate import DatagenConfig, run as run_datagen
     from eval.runner import EvalConfig, markdown_table, run as run_eval
+    from train.finetune import FinetuneConfig, run as run_finetune
     from train.pretrain import PretrainConfig, run as run_pretrain
 
     typer.echo("[demo] scene previews")
@@ -287,12 +290,21 @@ def demo(
                                 eval_every=100, checkpoint_every=100))
     val = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines() if "val_accuracy" in l]
     typer.echo(f"  held-out action accuracy {val[-1]['val_accuracy']:.1%}")
+    ft_dir = out / "finetune-lvs"
+    typer.echo(f"[demo] finetune lvs online with DQN from the pretrained run, {demo_finetune_steps} updates")
+    run_finetune(FinetuneConfig(out=ft_dir, init=run_dir, steps=demo_finetune_steps, val=sets["test"],
+                                eval_every=max(demo_finetune_steps // 3, 1), checkpoint_every=max(demo_finetune_steps // 3, 1),
+                                learning_starts=500, buffer_size=10000))
+    evs = [json.loads(l) for l in (ft_dir / "metrics.jsonl").read_text().splitlines() if "eval_success_rate" in l]
+    typer.echo(f"  test success {evs[0]['eval_success_rate']:.1%} before, {evs[-1]['eval_success_rate']:.1%} after "
+               f"(learning curve: {ft_dir / 'learning_curve.png'})")
     typer.echo("[demo] eval on the held-out test episodes")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
-                              methods=["oracle", "ibvs", "ibvs-gt4-nodepth", str(run_dir), f"{run_dir}@smooth5", f"{run_dir}@dis"],
-                              overwrite=True))
+                              methods=["oracle", "ibvs", "ibvs-gt4-nodepth", str(run_dir), f"{run_dir}@smooth5", f"{run_dir}@dis",
+                                       str(ft_dir), f"{ft_dir}@smooth5"],
+                              overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
-    typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}")
+    typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
 
 
 def _user(fn, *args, **kwargs):
