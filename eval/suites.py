@@ -1,6 +1,8 @@
 """Suites that reproduce the paper's comparisons, with the paper's figures beside ours.
 
 - ``table1``: perception inputs (the given pretrain runs: locomotion, siamese, lvs, lvs@smooth5);
+- ``table2``: rewards and distances (the given ``lvs finetune`` runs, labelled by their own
+  ``--reward`` / ``--distance``);
 - ``table3``: IBVS variants by scene family (plus the given lvs run, the paper's last row);
 - ``noise``: offset-noise sigma and coverage sweeps of the given lvs run, smoothed as in the paper.
 """
@@ -11,13 +13,18 @@ from pathlib import Path
 
 from lvs.errors import UserError
 
-SUITES = ("table1", "table3", "noise")
+SUITES = ("table1", "table2", "table3", "noise")
 
 PAPER_TABLE1 = {  # success short / long
     "locomotion": (26.5, 18.2),
     "siamese": (14.3, 28.8),
     "lvs": (85.7, 80.3),
     "lvs@smooth5": (90.9, 86.9),
+}
+PAPER_TABLE2 = {  # success overall, by (reward, distance)
+    ("dist-minimize", "polar"): 83.5,
+    ("progress", "polar"): 73.2,
+    ("progress", "pose"): 54.9,
 }
 PAPER_TABLE3 = {  # textured / non-textured / corridor
     "ibvs-gt4-gtdepth": ("GtCorr + GtDepth", (80.4, 72.2, 80.4)),
@@ -47,6 +54,11 @@ def expand(suite: str, methods: list[str]) -> list[str]:
         return list(dict.fromkeys(["oracle", *[k for k in PAPER_TABLE3 if k != "lvs"], *methods]))
     if not runs:
         raise UserError(f"--suite {suite} needs at least one lvs pretrain run as --method RUN")
+    if suite == "table2":
+        for r in runs:
+            if _reward_of(r) is None:
+                raise UserError(f"--suite table2 compares lvs finetune runs; {r} is not one (no --reward in its config.json)")
+        return list(dict.fromkeys(methods))
     if suite == "table1":
         out = list(methods)
         for r in runs:
@@ -57,6 +69,17 @@ def expand(suite: str, methods: list[str]) -> list[str]:
     out = [f"{base}@sigma{s}@smooth5" if s else f"{base}@smooth5" for s in NOISE_SIGMAS]
     out += [f"{base}@coverage{c}@smooth5" for c in NOISE_COVERAGES]
     return list(dict.fromkeys(out))
+
+
+def _reward_of(method: str) -> tuple[str, str] | None:
+    """(reward, distance) of an ``lvs finetune`` run, from its config.json."""
+    import json
+
+    try:
+        ident = json.loads((Path(method.split("@")[0]) / "config.json").read_text())["identity"]
+        return ident["reward"], ident["distance"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _pct(x) -> str:
@@ -79,6 +102,16 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
             r = meth[key]
             lines.append(f"| {key} ({model}) | {_pct(r['success_rate_short'])} | {_pct(r['success_rate_long'])} | "
                          f"{_pct(r['success_rate'])} | {p[0]} | {p[1]} |")
+    elif suite == "table2":
+        lines += ["| reward + distance | run | ours overall | ours short | ours long | paper overall |", "|---|---|---|---|---|---|"]
+        for m, key in names.items():
+            rd = _reward_of(m)
+            if rd is None:
+                continue
+            r = meth[key]
+            label = {"dist-minimize": "DistMinimize", "progress": "Progress"}[rd[0]] + " + " + {"polar": "d_polar", "pose": "d_pose"}[rd[1]]
+            lines.append(f"| {label} | `{key}` | {_pct(r['success_rate'])} | {_pct(r['success_rate_short'])} | "
+                         f"{_pct(r['success_rate_long'])} | {PAPER_TABLE2.get(rd, '–')} |")
     elif suite == "table3":
         fams = ("textured", "nontextured", "corridor")
         lines += ["| method | ours textured | ours non-textured | ours corridor | paper textured | paper non-textured | paper corridor |",

@@ -217,3 +217,22 @@ def test_suites_table3_and_noise(eval_dataset, tiny_datasets, tmp_path):
     assert len(res["methods"]) == 10 and (tmp_path / "noise" / "noise.png").exists()
     with pytest.raises(Exception, match="needs at least one"):
         EvalConfig(dataset=eval_dataset, out=tmp_path / "x", suite="noise", methods=["oracle"])
+
+
+def test_suite_table2_labels_finetune_runs_by_their_reward(eval_dataset, tiny_datasets, tmp_path):
+    from eval.runner import EvalConfig, run as run_eval
+    from train.finetune import FinetuneConfig, run as finetune
+    from train.pretrain import PretrainConfig, run as pretrain
+
+    train, _ = tiny_datasets
+    init = pretrain(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "pre", steps=2, batch_size=8, checkpoint_every=2))
+    runs = []
+    for reward, distance in (("dist-minimize", "polar"), ("progress", "pose")):
+        runs.append(str(finetune(FinetuneConfig(out=tmp_path / f"ft-{reward}-{distance}", init=init, steps=4, batch_size=16,
+                                                learning_starts=16, buffer_size=200, reward=reward, distance=distance,
+                                                scenes=["textured_0000"], workers=0, compile=False))))
+    run_eval(EvalConfig(dataset=eval_dataset, out=tmp_path / "t2", suite="table2", episodes=2, methods=runs))
+    md = (tmp_path / "t2" / "table2.md").read_text()
+    assert "DistMinimize + d_polar" in md and "83.5" in md and "Progress + d_pose" in md and "54.9" in md
+    with pytest.raises(Exception, match="not one"):
+        EvalConfig(dataset=eval_dataset, out=tmp_path / "y", suite="table2", methods=[str(init)])

@@ -107,64 +107,96 @@ def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last:
 
 
 def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, compile: bool = True) -> dict:
-    """Finetune figures: the collector's env steps/s (epsilon-greedy act + env step + storing the
-    observation in the replay buffer, no updates) beside the bare render fps of the same poses,
-    interleaved; ms per DQN update at batch 128 for each CPU variant tried (float32, channels-last,
-    + bfloat16 autocast, + torch.compile); the extrapolated hours of the paper's 50k updates."""
+    """Finetune figures: the collector's env steps/s - the training path without updates: env
+    worker processes stepping round-robin while this process acts (epsilon-greedy) and stores each
+    observation in the replay buffer - with 1 and 2 workers, beside the bare render fps of one
+    process (measured before and after); ms per DQN update at batch 128 for each CPU variant tried
+    (float32, channels-last, + bfloat16 autocast, + torch.compile); the extrapolated hours of the
+    paper's 50k updates."""
     import torch
 
+    from lvs.scenes import default_scene_ids, load_scene
+    from lvs.sim import World
     from train.data import ONLINE_ARRAYS
-    from train.finetune import QFunction, ReplayBuffer
+    from train.finetune import EnvWorker, FinetuneConfig, QFunction, ReplayBuffer, _env_kwargs
     from train.models import ModelConfig, build_model
 
-    from lvs.sim import World
-    from lvs.scenes import default_scene_ids, load_scene
-    from train.finetune import EnvWorker, FinetuneConfig, _env_kwargs
+    world = World(load_scene(default_scene_ids("train")[0]), resolution)
+    rng = np.random.default_rng(0)
+    poses = [world.scene.sample_free_pose(rng, 0.3) for _ in range(64)]
 
-    # the training path: the env in its worker process, acting and storing in this one
-    cfg = FinetuneConfig(out="/nonexistent", model="lvs", max_steps=50)
-    env = EnvWorker(_env_kwargs(cfg, resolution), "lvs", 0, 0)
-    world = World(load_scene(default_scene_ids("train")[0]), resolution)  # bare render, same process as before
+    def bare_render_fps(sec: float) -> float:
+        k, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < sec:
+            world.render(poses[k % len(poses)])
+            k += 1
+        return k / (time.perf_counter() - t0)
+
     model = build_model(ModelConfig(resolution=resolution)).eval()
     q = QFunction(model, True, True, "cpu")
-    buf = ReplayBuffer(4096, {"corr": ((resolution, resolution, 3), ONLINE_ARRAYS["corr"][0])})
-    rng = np.random.default_rng(0)
-    k = 0
-    env.send("reset", k)
-    arr, info = env.recv()
-    buf.start(arr)
-    pose = world.scene.sample_free_pose(rng, 0.3)
-    step_s, render_s = [], []
-    t_end = time.perf_counter() + seconds
-    while time.perf_counter() < t_end:
-        t0 = time.perf_counter()
-        if rng.random() < 0.3:
-            a = int(rng.integers(7))
-        else:
-            with torch.no_grad():
-                a = int(q({"corr": arr["corr"][None]})[0].argmax())
-        env.send("step", a)
-        arr, r, term, trunc, info = env.recv()
-        buf.add(a, r, term, arr)
-        t1 = time.perf_counter()
-        world.render(pose)
-        render_s.append(time.perf_counter() - t1)
-        step_s.append(t1 - t0)
-        if term or trunc:
-            k += 1
-            env.send("reset", k)
-            arr, info = env.recv()
-            buf.start(arr)
-            pose = world.scene.sample_free_pose(rng, 0.3)
-    env.close()
+    # one scene, as the render figure: a worker loads each scene it meets once (~1 s), which a long
+    # run amortises but a few seconds of benchmark would not
+    cfg = FinetuneConfig(out="/nonexistent", model="lvs", max_steps=50, scenes=[default_scene_ids("train")[0]])
+
+    def collector(n_workers: int, sec: float) -> float:
+        """The training path without updates: env workers step round-robin, this process acts
+        (epsilon 0.3) and stores every observation in the replay buffer."""
+        envs = [EnvWorker(_env_kwargs(cfg, resolution), "lvs", 0, 0) for _ in range(n_workers)]
+        buf = ReplayBuffer(4096, {"corr": ((resolution, resolution, 3), ONLINE_ARRAYS["corr"][0])}, streams=n_workers)
+        started = 0
+        for w in envs:
+            w.send("reset", started)
+            started += 1
+        resetting = [True] * n_workers
+        obs = [None] * n_workers
+        steps, i, t0 = 0, 0, None
+        while t0 is None or time.perf_counter() - t0 < sec:
+            out = envs[i].recv()
+            if resetting[i]:
+                obs[i] = out[0]
+                buf.start(obs[i], i)
+            else:
+                obs[i], r, term, trunc, _ = out
+                buf.add(a_sent[i], r, term, obs[i], i)
+                steps += 1 if t0 is not None else 0
+                if term or trunc:
+                    envs[i].send("reset", started)
+                    started += 1
+                    resetting[i] = True
+                    i = (i + 1) % n_workers
+                    continue
+            if t0 is None and all(o is not None for o in obs):
+                t0 = time.perf_counter()  # every worker is up: start the clock
+            if rng.random() < 0.3:
+                a = int(rng.integers(7))
+            else:
+                with torch.inference_mode():
+                    a = int(q({"corr": obs[i]["corr"][None]})[0].argmax())
+            a_sent[i] = a
+            envs[i].send("step", a)
+            resetting[i] = False
+            i = (i + 1) % n_workers
+        rate = steps / (time.perf_counter() - t0)
+        for w in envs:
+            w.close()
+        return rate
+
+    a_sent: list = [None] * 8
+    r0 = bare_render_fps(seconds / 2)
+    c1 = collector(1, seconds)
+    c2 = collector(2, seconds)
+    r1 = bare_render_fps(seconds / 2)
     world.close()
-    step_med, render_med = float(np.median(step_s)), float(np.median(render_s))
+    render = (r0 + r1) / 2
     out = {
-        f"collector_env_steps_per_s_{resolution}": round(1.0 / step_med, 1),
-        f"render_fps_{resolution}": round(1.0 / render_med, 1),
-        f"collector_over_render_{resolution}": round(render_med / step_med, 3),
+        f"render_fps_{resolution}": round(render, 1),
+        f"collector_env_steps_per_s_{resolution}_1_worker": round(c1, 1),
+        f"collector_env_steps_per_s_{resolution}_2_workers": round(c2, 1),
+        f"collector_over_render_{resolution}_1_worker": round(c1 / render, 3),
+        f"collector_over_render_{resolution}_2_workers": round(c2 / render, 3),
         "torch_threads": torch.get_num_threads(),
     }
+    step_med = 1.0 / c2
     variants = [("float32", False, False, False), ("channels_last", False, True, False), ("channels_last_bf16", True, True, False)]
     if compile:
         variants.append(("channels_last_bf16_compile", True, True, True))

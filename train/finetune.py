@@ -49,7 +49,7 @@ class FinetuneConfig:
     out: Path
     init: Path | None = None
     model: str | None = None
-    steps: int = 20000  # gradient updates
+    steps: int = 15000  # gradient updates
     resolution: int | None = None
     reward: str = "dist-minimize"
     distance: str = "polar"

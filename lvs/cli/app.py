@@ -175,7 +175,7 @@ def finetune(
     out: Annotated[Path, typer.Option(help="Run folder (rerun the same command to resume after an interruption).")],
     init: Annotated[Optional[Path], typer.Option(help="Start from this lvs pretrain (or finetune) run.")] = None,
     model: Annotated[Optional[str], typer.Option(help="Start from scratch with this model (lvs, siamese, inverse-dynamics) instead of --init.")] = None,
-    steps: Annotated[int, typer.Option(help="DQN updates (one per environment step after --learning-starts); a rerun with more extends the run.")] = 20000,
+    steps: Annotated[int, typer.Option(help="DQN updates (one per environment step after --learning-starts); a rerun with more extends the run.")] = 15000,
     val: Annotated[Optional[Path], typer.Option(help="Test-split dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/.")] = None,
     reward: Annotated[str, typer.Option(help="dist-minimize (the paper's) or progress (Sadeghi's).")] = "dist-minimize",
     distance: Annotated[str, typer.Option(help="Distance the reward uses: polar (d_polar) or pose (LaValle).")] = "polar",
@@ -246,7 +246,7 @@ def evaluate(
     video: Annotated[int, typer.Option(help="Record the first N episodes of every method as videos/METHOD.mp4: current view, goal view, coloured correspondence and the action values (the paper's Figure 1).")] = 0,
     suite: Annotated[
         Optional[str],
-        typer.Option(help="table1 (perception inputs: give the pretrain runs), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given); the paper's figures are printed beside ours."),
+        typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given); the paper's figures are printed beside ours."),
     ] = None,
 ) -> None:
     """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""
