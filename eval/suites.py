@@ -62,13 +62,22 @@ def expand(suite: str, methods: list[str]) -> list[str]:
     if suite == "table1":
         out = list(methods)
         for r in runs:
-            if "@" not in r:
+            if "@" not in r and _model_of(r) == "lvs":  # smoothing applies to correspondence maps only
                 out.append(f"{r}@smooth5")
         return list(dict.fromkeys(out))
     base = runs[0].split("@")[0]
     out = [f"{base}@sigma{s}@smooth5" if s else f"{base}@smooth5" for s in NOISE_SIGMAS]
     out += [f"{base}@coverage{c}@smooth5" for c in NOISE_COVERAGES]
     return list(dict.fromkeys(out))
+
+
+def _model_of(method: str) -> str | None:
+    import json
+
+    try:
+        return json.loads((Path(method.split("@")[0]) / "config.json").read_text())["model"]["name"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _reward_of(method: str) -> tuple[str, str] | None:
@@ -98,7 +107,7 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
                 continue
             model = meth[key].get("model", "")
             paper_key = model + ("@smooth5" if "@smooth" in m else "")
-            p = PAPER_TABLE1.get(paper_key, (float("nan"), float("nan")))
+            p = PAPER_TABLE1.get(paper_key, ("–", "–"))
             r = meth[key]
             lines.append(f"| {key} ({model}) | {_pct(r['success_rate_short'])} | {_pct(r['success_rate_long'])} | "
                          f"{_pct(r['success_rate'])} | {p[0]} | {p[1]} |")

@@ -85,8 +85,10 @@ def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last:
     target.load_state_dict(model.state_dict())
     target.eval()
     cb = batch if compile else None
-    q, qt = QFunction(model, amp, channels_last, "cpu", cb), QFunction(target, amp, channels_last, "cpu", cb)
-    params = list(model.parameters())
+    q = QFunction(model, amp, channels_last, "cpu", cb, dueling=True)
+    qt = QFunction(target, amp, channels_last, "cpu", cb, dueling=True)
+    qt.load_from(q)
+    params = q.parameters()
     opt = torch.optim.RMSprop(params, lr=cfg.lr)
     rng = np.random.default_rng(0)
 

@@ -49,7 +49,7 @@ class FinetuneConfig:
     out: Path
     init: Path | None = None
     model: str | None = None
-    steps: int = 15000  # gradient updates
+    steps: int = 10000  # gradient updates
     resolution: int | None = None
     reward: str = "dist-minimize"
     distance: str = "polar"
@@ -69,6 +69,7 @@ class FinetuneConfig:
     eps_decay: float = 10000.0
     freeze_encoder: bool = False
     calibrate_head: bool = True
+    dueling: bool = True  # a state-value stream beside the (pretrained) action head
     smooth: int | None = None  # correspondence smoothing; default: the init run's
     val: Path | None = None
     eval_every: int = 1000
@@ -317,10 +318,16 @@ class QFunction:
     """A :class:`train.models.ServoNet` used as a Q-function: the encoder under bfloat16 autocast
     (optional) and channels-last memory, the head and the loss in float32."""
 
-    def __init__(self, model, amp: bool, channels_last: bool, device: str, compile_batch: int | None = None):
+    def __init__(self, model, amp: bool, channels_last: bool, device: str, compile_batch: int | None = None,
+                 dueling: bool = False):
         import torch
 
         self.model = model.to(device)
+        self.value = None
+        if dueling:  # a state-value stream beside the action head (Wang et al. 2016)
+            self.value = torch.nn.Linear(model.head.in_features, 1).to(device)
+            torch.nn.init.zeros_(self.value.weight)
+            torch.nn.init.zeros_(self.value.bias)
         self.device = device
         self.amp = amp and device == "cpu"
         self.mf = torch.channels_last if channels_last else torch.contiguous_format
@@ -356,8 +363,24 @@ class QFunction:
                 z = enc(views[0])
             else:
                 z = torch.cat(enc(torch.cat(views, 0)).split(n, 0), 1)  # shared encoder, one pass
-        out = self.model.head(z.float())
+        z = z.float()
+        out = self.model.head(z)
+        if self.value is not None:
+            # Q = V(s) + scale * (A(s, a) - mean_a A(s, a)); V reads detached features, so the encoder
+            # learns only from the action ranking and keeps the pretrained features
+            return self.value(z.detach()) + self.scale * (out - out.mean(1, keepdim=True))
         return out if (self.scale == 1.0 and self.offset == 0.0) else out * self.scale + self.offset
+
+    def parameters(self) -> list:
+        ps = [p for p in self.model.parameters() if p.requires_grad]
+        return ps + (list(self.value.parameters()) if self.value is not None else [])
+
+    def load_from(self, other: "QFunction") -> None:
+        """Hard copy of ``other`` (weights and BatchNorm running statistics)."""
+        self.model.load_state_dict(other.model.state_dict())
+        if self.value is not None:
+            self.value.load_state_dict(other.value.state_dict())
+        self.scale, self.offset = other.scale, other.offset
 
 
 class GreedyQ:
@@ -440,15 +463,21 @@ def calibrate_head(model, q: QFunction, buffer: ReplayBuffer, gamma: float, rng,
     was = model.training
     model.eval()
     q.scale, q.offset = 1.0, 0.0
+    value, q.value = q.value, None  # the head's own outputs
     with torch.no_grad():
         logits = torch.cat([q({k: a[i:i + 256] for k, a in arrays.items()}) for i in range(0, len(idx), 256)]).cpu().numpy()
     model.train(was)
+    q.value = value
     x = logits[np.arange(len(idx)), buffer.action[idx]]
     y = g[idx]
     vx = float(np.var(x))
     s = float(np.cov(x, y, bias=True)[0, 1] / vx) if vx > 1e-12 else 1e-3
     s = float(np.clip(s, 1e-3, 1.0))
     c = float(np.mean(y) - s * np.mean(x))
+    if q.value is not None:  # the state-value stream starts at the mean return; Q = V + s (A - mean A)
+        with torch.no_grad():
+            q.value.bias.fill_(float(np.mean(y)))
+        c = 0.0
     return {"q_scale": s, "q_offset": c, "calibration_samples": int(len(idx))}
 
 
@@ -517,7 +546,21 @@ def _latest_checkpoint(run: Path) -> Path | None:
     return ck[-1] if ck else None
 
 
-def _save_checkpoint(run: Path, model, target, opt, state: dict, extra: dict, keep: int = 2) -> None:
+def _tensors(module) -> dict:
+    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+
+
+def _save_value(q: "QFunction", path: Path) -> None:
+    from safetensors.torch import save_file
+
+    if q.value is not None:
+        save_file(_tensors(q.value), str(path), metadata={"q_scale": repr(q.scale), "formula": "Q = V(z) + q_scale * (A - mean_a A)"})
+
+
+def _save_checkpoint(run: Path, q: "QFunction", qt: "QFunction", opt, state: dict, extra: dict, keep: int = 2) -> None:
+    """``checkpoints/update-N/``: the online net (``model.safetensors`` + ``config.json``, loadable
+    as any policy), its value stream, the target net, RMSprop state and the counters; written under a
+    temporary name and renamed. The run's top-level model (and value stream) is refreshed too."""
     from safetensors.torch import save_file
 
     from train.models import save_model
@@ -526,25 +569,31 @@ def _save_checkpoint(run: Path, model, target, opt, state: dict, extra: dict, ke
     final = run / "checkpoints" / f"update-{state['updates']:07d}"
     tmp = final.with_name(final.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    save_model(model, tmp, extra)
-    save_file({k: v.detach().cpu().contiguous() for k, v in target.state_dict().items()}, str(tmp / "target.safetensors"))
+    save_model(q.model, tmp, extra)
+    _save_value(q, tmp / "value.safetensors")
+    save_file(_tensors(qt.model), str(tmp / "target.safetensors"))
+    _save_value(qt, tmp / "target_value.safetensors")
     save_optimizer(opt, tmp / "optimizer.safetensors")
     _write_json_atomic(tmp / "state.json", state)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
-    save_model(model, run, extra)
+    save_model(q.model, run, extra)
+    _save_value(q, run / "value.safetensors")
     for old in sorted((run / "checkpoints").glob("update-*[0-9]"))[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _load_checkpoint(ck: Path, model, target, opt) -> dict:
+def _load_checkpoint(ck: Path, q: "QFunction", qt: "QFunction", opt) -> dict:
     from safetensors.torch import load_file
 
     from train.pretrain import load_optimizer
 
     try:
-        model.load_state_dict(load_file(str(ck / "model.safetensors")))
-        target.load_state_dict(load_file(str(ck / "target.safetensors")))
+        q.model.load_state_dict(load_file(str(ck / "model.safetensors")))
+        qt.model.load_state_dict(load_file(str(ck / "target.safetensors")))
+        if q.value is not None:
+            q.value.load_state_dict(load_file(str(ck / "value.safetensors")))
+            qt.value.load_state_dict(load_file(str(ck / "target_value.safetensors")))
         load_optimizer(opt, ck / "optimizer.safetensors")
         return json.loads((ck / "state.json").read_text())
     except Exception as e:
@@ -663,19 +712,20 @@ def run(cfg: FinetuneConfig) -> Path:
     if cfg.freeze_encoder:
         for p in model.encoder.parameters():
             p.requires_grad_(False)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.RMSprop(params, lr=cfg.lr)
     cb = cfg.batch_size if cfg.compile else None
-    q = QFunction(model, cfg.amp, cfg.channels_last, cfg.device, cb)
-    qt = QFunction(target, cfg.amp, cfg.channels_last, cfg.device, cb)
+    q = QFunction(model, cfg.amp, cfg.channels_last, cfg.device, cb, dueling=cfg.dueling)
+    qt = QFunction(target, cfg.amp, cfg.channels_last, cfg.device, cb, dueling=cfg.dueling)
+    qt.load_from(q)
+    params = q.parameters()
+    opt = torch.optim.RMSprop(params, lr=cfg.lr)
     target.eval()
-    for p in target.parameters():
+    for p in qt.parameters():
         p.requires_grad_(False)
 
     state = {"updates": 0, "env_steps": 0, "episodes": 0, "best_success": -1.0, "calibrated": init_model is None or not cfg.calibrate_head}
     loaded = False
     if resuming and (ck := _latest_checkpoint(run_dir)) is not None:
-        state = _load_checkpoint(ck, model, target, opt)
+        state = _load_checkpoint(ck, q, qt, opt)
         loaded = True
         qt.scale, qt.offset = q.scale, q.offset = state.get("q_scale", 1.0), state.get("q_offset", 0.0)
         if "q_scale" in state:
@@ -776,7 +826,7 @@ def run(cfg: FinetuneConfig) -> Path:
                          "episode_collision": float(ninfo["collision"])})
                     ep_return[i], ep_len[i] = 0.0, 0
                     if cfg.tau >= 1 and state["episodes"] % cfg.target_update == 0 and state["calibrated"]:
-                        target.load_state_dict(model.state_dict())
+                        qt.load_from(q)
                     obs[i] = None
             # act (epsilon-greedy with the online net in eval mode), or start a new episode
             if obs[i] is None:
@@ -796,10 +846,10 @@ def run(cfg: FinetuneConfig) -> Path:
                 continue
             if not state["calibrated"]:
                 c = calibrate_head(model, q, buf, cfg.gamma, np.random.default_rng([cfg.seed, 13]))
-                target.load_state_dict(model.state_dict())
                 state["calibrated"] = True
                 state["q_scale"], state["q_offset"] = c["q_scale"], c["q_offset"]
-                qt.scale, qt.offset = q.scale, q.offset = c["q_scale"], c["q_offset"]
+                q.scale, q.offset = c["q_scale"], c["q_offset"]
+                qt.load_from(q)
                 full_cfg["q_scale"], full_cfg["q_offset"] = c["q_scale"], c["q_offset"]
                 log({"updates": state["updates"], "env_steps": state["env_steps"], **c})
             if state["env_steps"] % cfg.train_freq:
@@ -813,10 +863,12 @@ def run(cfg: FinetuneConfig) -> Path:
                 raise Diverged(f"TD loss became {loss_v} at update {state['updates'] + 1}; the last checkpoint in {run_dir} is kept")
             if cfg.tau < 1:
                 with torch.no_grad():
-                    for pt, po in zip(target.parameters(), model.parameters()):
-                        pt.lerp_(po, cfg.tau)
-                    for bt, bo in zip(target.buffers(), model.buffers()):
-                        bt.copy_(bo)  # BatchNorm running statistics follow the online net
+                    pairs = [(target, model)] + ([(qt.value, q.value)] if q.value is not None else [])
+                    for tmod, omod in pairs:
+                        for pt, po in zip(tmod.parameters(), omod.parameters()):
+                            pt.lerp_(po, cfg.tau)
+                        for bt, bo in zip(tmod.buffers(), omod.buffers()):
+                            bt.copy_(bo)  # BatchNorm running statistics follow the online net
             state["updates"] += 1
             bar.update(1)
             t_upd += time.perf_counter() - tu
@@ -841,7 +893,7 @@ def run(cfg: FinetuneConfig) -> Path:
                     save_model(model, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": r["success_rate"]})
                 plot_learning_curve(run_dir)
             if u % cfg.checkpoint_every == 0 or u == cfg.steps:
-                _save_checkpoint(run_dir, model, target, opt, {**state}, full_cfg)
+                _save_checkpoint(run_dir, q, qt, opt, {**state}, full_cfg)
     finally:
         bar.close()
         for w in envs:
