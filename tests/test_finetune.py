@@ -84,11 +84,12 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tmp_p
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     evals = [r_ for r_ in rows if "eval_success_rate" in r_]
     assert evals[0]["updates"] == 0 and evals[-1]["updates"] == 300  # before finetune, and the last
-    assert any("calibration_scale" in r_ for r_ in rows)
+    assert any("q_scale" in r_ for r_ in rows)
     eps = [r_["epsilon"] for r_ in rows if "epsilon" in r_]
     assert all(a >= b for a, b in zip(eps, eps[1:]))  # epsilon keeps decaying across the resume
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert (out / "best" / "model.safetensors").exists()
+    assert (out / "value.safetensors").exists() and (out / "checkpoints" / "update-0000300" / "target_value.safetensors").exists()
     assert json.loads((out / "config.json").read_text())["kind"] == "lvs-finetune"
     # the run's model reloads to bit-identical outputs of its last checkpoint
     a, b = load_model(out), load_model(out / "checkpoints" / "update-0000300")
