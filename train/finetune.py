@@ -637,13 +637,25 @@ def plot_learning_curve(run: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [3, 2]})
+    ax, ax2 = axes
     if ep:
         u = np.array([r["updates"] for r in ep])
         s = np.array([r["episode_success"] for r in ep], float)
         k = max(1, min(100, len(s) // 5))
-        ma = np.convolve(s, np.ones(k) / k, mode="valid")
-        ax.plot(u[k - 1:], ma, color="0.6", lw=1, label=f"train episodes (moving avg. of {k}, with exploration)")
+        ma = lambda x: np.convolve(np.asarray(x, float), np.ones(k) / k, mode="valid")
+        ax.plot(u[k - 1:], ma(s), color="0.6", lw=1, label=f"train episodes (moving avg. of {k}, with exploration)")
+        # what the agent optimises beside what we score: return, length and collisions of its episodes
+        ax2.plot(u[k - 1:], ma([r["episode_return"] for r in ep]), label="episode return")
+        ax2.plot(u[k - 1:], ma(s), label="episode success")
+        ax2.plot(u[k - 1:], ma([r["episode_collision"] for r in ep]), label="episode collision")
+        ax2.plot(u[k - 1:], ma([r["episode_length"] for r in ep]) / 50, label="episode length / 50")
+        ax2.set_xlabel("DQN updates")
+        ax2.set_title(f"training episodes (moving avg. of {k})", fontsize=9)
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=7)
+    else:
+        ax2.axis("off")
     if ev:
         u = [r["updates"] for r in ev]
         ax.plot(u, [r["eval_success_rate"] for r in ev], "o-", label="test success (greedy)")
