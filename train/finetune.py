@@ -522,24 +522,6 @@ def _load_init(cfg: FinetuneConfig):
     return model, mcfg
 
 
-def _prepare_run(cfg: FinetuneConfig) -> bool:
-    run = cfg.out
-    if run.exists() and not run.is_dir():
-        raise UserError(f"--out {run} is a file; give a folder for the run")
-    if run.is_dir() and any(run.iterdir()):
-        try:
-            old = json.loads((run / "config.json").read_text())
-        except (OSError, ValueError):
-            raise UserError(f"--out {run} holds other files (no lvs run config.json); choose a new folder") from None
-        if old.get("kind") != RUN_KIND:
-            raise UserError(f"--out {run} holds a run of another kind ({old.get('kind')!r}); choose a new folder")
-        if old.get("identity") != cfg.identity():
-            raise UserError(f"--out {run} holds a finetune run with other settings; rerun with the same options to resume, or choose a new --out")
-        return True
-    run.mkdir(parents=True, exist_ok=True)
-    return False
-
-
 def _latest_checkpoint(run: Path) -> Path | None:
     d = run / "checkpoints"
     ck = sorted(d.glob("update-*[0-9]")) if d.exists() else []
@@ -706,7 +688,9 @@ def run(cfg: FinetuneConfig) -> Path:
                 load_scene(sid)
             except ValueError as e:
                 raise UserError(f"--scene: {e}") from None
-    resuming = _prepare_run(cfg)
+    from train.pretrain import prepare_run_dir
+
+    resuming = prepare_run_dir(cfg.out, RUN_KIND, cfg.identity(), "finetune")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     run_dir = cfg.out

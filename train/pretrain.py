@@ -140,21 +140,20 @@ def load_checkpoint(ckpt: Path, model, optimizer) -> int:
         raise UserError(f"checkpoint {ckpt} is corrupt ({type(e).__name__}); delete it to resume from the one before, or use a new --out") from None
 
 
-def _prepare_run(cfg: PretrainConfig, meta: dict) -> bool:
-    """Create the run dir or check it belongs to this run. Returns True when resuming."""
-    run = cfg.out
+def prepare_run_dir(run: Path, kind: str, identity: dict, label: str) -> bool:
+    """Create the run folder, or check that it holds a run of ``kind`` with the same ``identity``
+    (the options that define the run). Returns True when resuming. Never touches other files."""
     if run.exists() and not run.is_dir():
         raise UserError(f"--out {run} is a file; give a folder for the run")
-    cfg_file = run / "config.json"
     if run.is_dir() and any(run.iterdir()):
         try:
-            old = json.loads(cfg_file.read_text())
+            old = json.loads((run / "config.json").read_text())
         except (OSError, ValueError):
             raise UserError(f"--out {run} holds other files (no lvs run config.json); choose a new folder") from None
-        if old.get("kind") != RUN_KIND:
+        if old.get("kind") != kind:
             raise UserError(f"--out {run} holds a run of another kind ({old.get('kind')!r}); choose a new folder")
-        if old.get("identity") != cfg.identity():
-            raise UserError(f"--out {run} holds a pretrain run with other settings; rerun with the same options to resume, or choose a new --out")
+        if old.get("identity") != identity:
+            raise UserError(f"--out {run} holds a {label} run with other settings; rerun with the same options to resume, or choose a new --out")
         return True
     run.mkdir(parents=True, exist_ok=True)
     return False
@@ -196,7 +195,7 @@ def run(cfg: PretrainConfig) -> Path:
         raise UserError(f"--val {cfg.val} is {vmeta['resolution']}x{vmeta['resolution']} but --dataset is {res}x{res}; use datasets of one resolution")
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"--device {cfg.device}: no CUDA device here; use --device cpu")
-    resuming = _prepare_run(cfg, meta)
+    resuming = prepare_run_dir(cfg.out, RUN_KIND, cfg.identity(), "pretrain")
     run_dir = cfg.out
     mcfg = ModelConfig(name=cfg.model, resolution=res, use_valid_mask=cfg.use_valid_mask, smooth=cfg.smooth)
     full_cfg = {"kind": RUN_KIND, "identity": cfg.identity(), "steps": cfg.steps,
