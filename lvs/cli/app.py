@@ -317,6 +317,12 @@ def _user(fn, *args, **kwargs):
 
 
 def main(argv: list[str] | None = None) -> None:
+    # OpenMP threads that spin after each parallel region steal the second core from the env
+    # workers and other processes (measured: finetune collector 0.71x -> 0.88x render fps, DQN
+    # update time unchanged); torch loads OpenMP lazily, inside the commands, so this takes effect
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         rc = app(args=argv, standalone_mode=False)  # returns the code of a typer.Exit in this mode
         if isinstance(rc, int) and rc:
