@@ -140,49 +140,53 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
     assert r.returncode == 2 and "@blur3" in r.stderr
 
 
-def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
-    from eval.policy import dis_correspondence
+def _gt_view_pairs(scene, seed: int, n: int = 3):
+    """``n`` (rgb, goal_rgb, GT correspondence) triples: a start pose and a goal 2 steps ahead."""
     from lvs.correspondence import correspondence_map
     from lvs.sim import World
 
-    world = World(textured_scene, 128)
-    rng = np.random.default_rng(3)
+    world = World(scene, 128)
+    rng = np.random.default_rng(seed)
+    try:
+        for _ in range(n):
+            start = scene.sample_free_pose(rng, 0.6)
+            goal = step_pose(step_pose(start, 3), 4)
+            rgb, d = world.render(start)
+            grgb, gd = world.render(goal)
+            yield rgb, grgb, correspondence_map(d, start, gd, goal, world.intrinsics)
+    finally:
+        world.close()
+
+
+def _agreement(est, gt):
+    """Share of pixels valid in both maps, and the median offset error there."""
+    both = (gt[..., 2] > 0) & (est[..., 2] > 0)
+    return both.mean(), np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T))
+
+
+def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
+    from eval.policy import dis_correspondence
+
     errs = []
-    for _ in range(3):
-        start = textured_scene.sample_free_pose(rng, 0.6)
-        goal = step_pose(step_pose(start, 3), 4)
-        rgb, d = world.render(start)
-        grgb, gd = world.render(goal)
-        gt = correspondence_map(d, start, gd, goal, world.intrinsics)
-        est = dis_correspondence(rgb, grgb)
-        both = (gt[..., 2] > 0) & (est[..., 2] > 0)
-        assert both.mean() > 0.2
-        errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
-    world.close()
+    for rgb, grgb, gt in _gt_view_pairs(textured_scene, 3):
+        cover, err = _agreement(dis_correspondence(rgb, grgb), gt)
+        assert cover > 0.2
+        errs.append(err)
     assert max(errs) < 1.5, errs
 
 
 def test_sift_densified_correspondence_agrees_with_ground_truth(textured_scene):
     from eval.policy import CorrespondenceSource
-    from lvs.correspondence import correspondence_map
-    from lvs.sim import World
 
-    world = World(textured_scene, 128)
-    rng = np.random.default_rng(5)
     src = CorrespondenceSource.parse(["sift"])
+    rng = np.random.default_rng(5)
     errs, cover = [], []
-    for _ in range(3):
-        start = textured_scene.sample_free_pose(rng, 0.6)
-        goal = step_pose(step_pose(start, 3), 4)
-        rgb, d = world.render(start)
-        grgb, gd = world.render(goal)
-        gt = correspondence_map(d, start, gd, goal, world.intrinsics)
+    for rgb, grgb, gt in _gt_view_pairs(textured_scene, 5):
         src.reset()
         est = src.apply({"rgb": rgb, "goal_rgb": grgb, "correspondence": gt * np.nan}, rng)  # never reads GT
-        both = (gt[..., 2] > 0) & (est[..., 2] > 0)
-        cover.append(both.mean())
-        errs.append(np.median(np.hypot(*(est[both][:, :2] - gt[both][:, :2]).T)))
-    world.close()
+        c, e = _agreement(est, gt)
+        cover.append(c)
+        errs.append(e)
     assert min(cover) > 0.1, cover
     assert max(errs) < 4.0, errs  # nearest-match offsets: coarser than dense flow, far below a wrong match
 

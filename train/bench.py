@@ -151,6 +151,7 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
             started += 1
         resetting = [True] * n_workers
         obs = [None] * n_workers
+        a_sent = [None] * n_workers
         steps, i, t0 = 0, 0, None
         while t0 is None or time.perf_counter() - t0 < sec:
             out = envs[i].recv()
@@ -183,7 +184,6 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
             w.close()
         return rate
 
-    a_sent: list = [None] * 8
     r0 = bare_render_fps(seconds / 2)
     c1 = collector(1, seconds)
     c2 = collector(2, seconds)
