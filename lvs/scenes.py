@@ -109,6 +109,10 @@ class Scene:
         if (i < 0).any() or (j < 0).any() or (i >= nx).any() or (j >= ny).any() or (self.labels[i, j] < 0).any():
             return True
         o = self.obstacles
+        # only footprints that meet the segment's bounding box grown by the radius can be within
+        # `radius` of a sample point (an exact prefilter: it skips the sweep on most steps)
+        o = o[(o[:, 0] < max(p0[0], p1[0]) + radius) & (o[:, 1] > min(p0[0], p1[0]) - radius)
+              & (o[:, 2] < max(p0[1], p1[1]) + radius) & (o[:, 3] > min(p0[1], p1[1]) - radius)]
         if not len(o):
             return False
         dx = np.maximum(np.maximum(o[None, :, 0] - x[:, None], 0.0), x[:, None] - o[None, :, 1])

@@ -325,7 +325,7 @@ class QFunction:
         self.model = model.to(device)
         self.value = None
         if dueling:  # a state-value stream beside the action head (Wang et al. 2016)
-            self.value = torch.nn.Linear(model.head.in_features, 1).to(device)
+            self.value = torch.nn.Linear(model.head_in_features, 1).to(device)
             torch.nn.init.zeros_(self.value.weight)
             torch.nn.init.zeros_(self.value.bias)
         self.device = device
@@ -457,7 +457,7 @@ def calibrate_head(model, q: QFunction, buffer: ReplayBuffer, gamma: float, rng,
     idx = rng.choice(idx, size=min(n, len(idx)), replace=False)
     arrays = {k: a[idx] for k, a in buffer.obs.items()}
     with torch.no_grad():
-        w, b = model.head.weight, model.head.bias
+        w, b = model.head_last.weight, model.head_last.bias
         w.sub_(w.mean(0, keepdim=True))
         b.sub_(b.mean())
     was = model.training

@@ -10,6 +10,12 @@ Perception module (Li & Kosecka 2020): conv 5x5x16 stride 2 -> maxpool -> conv 3
 pool after the first conv is kept). Dropping the *latest* pools keeps the early downsampling, so a
 128x128 step costs about a third of dropping the first pool (the convs run at 32x32 and 16x16).
 The action module flattens the 256 values and maps them to 7 outputs with one linear layer.
+
+Two options beyond the paper, for ``lvs`` (off by default, so the default is the paper's network):
+``coords`` appends two fixed channels holding each pixel's normalised ray slope ((u - cx)/f-like,
+in [-1, 1]) to the map: the flow a rotation or a translation causes depends on where in the image a
+pixel is, which a convolution cannot see otherwise; ``head_hidden`` > 0 puts one hidden ReLU layer of
+that width into the action module.
 """
 
 from __future__ import annotations
@@ -35,6 +41,10 @@ class ModelConfig:
     use_valid_mask: bool = True
     #: lvs only: averaging-filter size applied to the correspondence map (0/1 = off)
     smooth: int = 0
+    #: lvs only: append two pixel-coordinate channels to the encoder input (CoordConv)
+    coords: bool = False
+    #: width of a hidden ReLU layer in the action module (0 = the paper's single linear layer)
+    head_hidden: int = 0
     num_actions: int = NUM_ACTIONS
 
     def __post_init__(self):
@@ -47,7 +57,7 @@ class ModelConfig:
     def in_channels(self) -> int:
         """Channels of one encoder input."""
         if self.name == "lvs":
-            return 3 if self.use_valid_mask else 2
+            return (3 if self.use_valid_mask else 2) + (2 if self.coords else 0)
         if self.name == "locomotion":
             return 9
         return 3
@@ -104,11 +114,31 @@ class ServoNet(nn.Module):
         self.cfg = cfg
         self.n_views = 2 if cfg.name in ("inverse-dynamics", "siamese") else 1
         self.encoder = Perception(cfg.in_channels, cfg.resolution)
-        self.head = nn.Linear(self.encoder.out_features * self.n_views, cfg.num_actions)
+        nf = self.encoder.out_features * self.n_views
+        if cfg.head_hidden > 0:
+            self.head = nn.Sequential(nn.Linear(nf, cfg.head_hidden), nn.ReLU(inplace=True),
+                                      nn.Linear(cfg.head_hidden, cfg.num_actions))
+        else:
+            self.head = nn.Linear(nf, cfg.num_actions)
+        self.head_in_features = nf
+        if cfg.coords and cfg.name == "lvs":
+            g = torch.linspace(-1.0, 1.0, cfg.resolution)
+            self.register_buffer("coord_grid", torch.stack(torch.meshgrid(g, g, indexing="xy"))[None], persistent=False)
+        else:
+            self.coord_grid = None
+
+    @property
+    def head_last(self) -> nn.Linear:
+        """The action module's output layer (what finetune's head calibration adjusts)."""
+        return self.head[-1] if isinstance(self.head, nn.Sequential) else self.head
 
     def features(self, *views: torch.Tensor) -> torch.Tensor:
         if self.n_views == 1:
-            return self.encoder(views[0])
+            x = views[0]
+            if self.coord_grid is not None:
+                g = self.coord_grid.to(dtype=x.dtype).expand(x.shape[0], -1, -1, -1)
+                x = torch.cat([x, g], 1)
+            return self.encoder(x)
         b = views[0].shape[0]
         z = self.encoder(torch.cat(views, 0))  # one pass, shared weights
         return torch.cat(z.split(b, 0), 1)

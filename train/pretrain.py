@@ -45,6 +45,8 @@ class PretrainConfig:
     augment: bool = True
     lr_schedule: str = "cosine"
     val_frames: int = 4096
+    coords: bool = False
+    head_hidden: int = 0
 
     def __post_init__(self):
         from train.models import MODEL_NAMES
@@ -58,6 +60,10 @@ class PretrainConfig:
                 raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if not self.lr > 0:
             raise UserError(f"--lr must be positive, got {self.lr}")
+        if self.head_hidden < 0:
+            raise UserError(f"--head-hidden must be 0 (off) or positive, got {self.head_hidden}")
+        if self.coords and self.model != "lvs":
+            raise UserError("--coords applies to --model lvs only")
         if self.lr_schedule not in ("cosine", "constant"):
             raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
 
@@ -70,6 +76,9 @@ class PretrainConfig:
     def identity(self) -> dict:
         d = asdict(self)
         d = {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
+        for k in ("coords", "head_hidden"):  # runs from before these options existed keep resuming
+            if not d[k]:
+                d.pop(k)
         d.pop("steps")  # a resumed run may be extended
         d.pop("out")
         return d
@@ -197,7 +206,8 @@ def run(cfg: PretrainConfig) -> Path:
         raise UserError(f"--device {cfg.device}: no CUDA device here; use --device cpu")
     resuming = prepare_run_dir(cfg.out, RUN_KIND, cfg.identity(), "pretrain")
     run_dir = cfg.out
-    mcfg = ModelConfig(name=cfg.model, resolution=res, use_valid_mask=cfg.use_valid_mask, smooth=cfg.smooth)
+    mcfg = ModelConfig(name=cfg.model, resolution=res, use_valid_mask=cfg.use_valid_mask, smooth=cfg.smooth,
+                       coords=cfg.coords, head_hidden=cfg.head_hidden)
     full_cfg = {"kind": RUN_KIND, "identity": cfg.identity(), "steps": cfg.steps,
                 "dataset_split": meta["split"], "val_split": vmeta["split"] if vmeta else None,
                 "argv": sys.argv}
