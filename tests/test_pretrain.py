@@ -21,7 +21,7 @@ def test_perception_gives_16x16_map(res, pools):
     assert p.net(torch.zeros(2, 3, res, res)).shape == (2, 1, MAP_SIZE, MAP_SIZE)
 
 
-@pytest.mark.parametrize("name,extra", [(n, {}) for n in MODEL_NAMES] + [("lvs", {"coords": True, "head_hidden": 64})])
+@pytest.mark.parametrize("name,extra", [(n, {}) for n in MODEL_NAMES] + [("lvs", {"coords": True, "head_hidden": 64, "head_dropout": 0.2})])
 def test_overfits_a_fixed_batch_and_reloads_bit_identical(tiny_datasets, tmp_path, name, extra):
     train, _ = tiny_datasets
     data = TrainData.load(train)

@@ -15,13 +15,14 @@ Two options beyond the paper, for ``lvs`` (off by default, so the default is the
 ``coords`` appends two fixed channels holding each pixel's normalised ray slope ((u - cx)/f-like,
 in [-1, 1]) to the map: the flow a rotation or a translation causes depends on where in the image a
 pixel is, which a convolution cannot see otherwise; ``head_hidden`` > 0 puts one hidden ReLU layer of
-that width into the action module.
+that width into the action module (``head_dropout`` on it).
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -45,6 +46,8 @@ class ModelConfig:
     coords: bool = False
     #: width of a hidden ReLU layer in the action module (0 = the paper's single linear layer)
     head_hidden: int = 0
+    #: dropout on the hidden layer of the action module (with ``head_hidden`` > 0)
+    head_dropout: float = 0.0
     num_actions: int = NUM_ACTIONS
 
     def __post_init__(self):
@@ -116,8 +119,10 @@ class ServoNet(nn.Module):
         self.encoder = Perception(cfg.in_channels, cfg.resolution)
         nf = self.encoder.out_features * self.n_views
         if cfg.head_hidden > 0:
-            self.head = nn.Sequential(nn.Linear(nf, cfg.head_hidden), nn.ReLU(inplace=True),
-                                      nn.Linear(cfg.head_hidden, cfg.num_actions))
+            # named so that the weights are head.0.* and head.2.* with or without the dropout
+            self.head = nn.Sequential(OrderedDict([
+                ("0", nn.Linear(nf, cfg.head_hidden)), ("1", nn.ReLU(inplace=True)),
+                ("dropout", nn.Dropout(cfg.head_dropout)), ("2", nn.Linear(cfg.head_hidden, cfg.num_actions))]))
         else:
             self.head = nn.Linear(nf, cfg.num_actions)
         self.head_in_features = nf

@@ -47,6 +47,7 @@ class PretrainConfig:
     val_frames: int = 4096
     coords: bool = False
     head_hidden: int = 0
+    head_dropout: float = 0.0
 
     def __post_init__(self):
         from train.models import MODEL_NAMES
@@ -62,6 +63,10 @@ class PretrainConfig:
             raise UserError(f"--lr must be positive, got {self.lr}")
         if self.head_hidden < 0:
             raise UserError(f"--head-hidden must be 0 (off) or positive, got {self.head_hidden}")
+        if not 0.0 <= self.head_dropout < 1.0:
+            raise UserError(f"--head-dropout must be in [0, 1), got {self.head_dropout}")
+        if self.head_dropout and not self.head_hidden:
+            raise UserError("--head-dropout needs a hidden layer: add --head-hidden N")
         if self.coords and self.model != "lvs":
             raise UserError("--coords applies to --model lvs only")
         if self.lr_schedule not in ("cosine", "constant"):
@@ -76,7 +81,7 @@ class PretrainConfig:
     def identity(self) -> dict:
         d = asdict(self)
         d = {k: (str(v) if isinstance(v, Path) else v) for k, v in d.items()}
-        for k in ("coords", "head_hidden"):  # runs from before these options existed keep resuming
+        for k in ("coords", "head_hidden", "head_dropout"):  # runs from before these options existed keep resuming
             if not d[k]:
                 d.pop(k)
         d.pop("steps")  # a resumed run may be extended
@@ -207,7 +212,7 @@ def run(cfg: PretrainConfig) -> Path:
     resuming = prepare_run_dir(cfg.out, RUN_KIND, cfg.identity(), "pretrain")
     run_dir = cfg.out
     mcfg = ModelConfig(name=cfg.model, resolution=res, use_valid_mask=cfg.use_valid_mask, smooth=cfg.smooth,
-                       coords=cfg.coords, head_hidden=cfg.head_hidden)
+                       coords=cfg.coords, head_hidden=cfg.head_hidden, head_dropout=cfg.head_dropout)
     full_cfg = {"kind": RUN_KIND, "identity": cfg.identity(), "steps": cfg.steps,
                 "dataset_split": meta["split"], "val_split": vmeta["split"] if vmeta else None,
                 "argv": sys.argv}

@@ -156,6 +156,7 @@ def pretrain(
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 250,
     coords: Annotated[bool, typer.Option(help="lvs: append two pixel-coordinate channels to the map (beyond the paper).")] = False,
     head_hidden: Annotated[int, typer.Option(help="Hidden ReLU layer of this width in the action module (0 = the paper's single linear layer).")] = 0,
+    head_dropout: Annotated[float, typer.Option(help="Dropout on that hidden layer (needs --head-hidden).")] = 0.0,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB. Rerun the same command to resume after an interruption."""
     from train.pretrain import Diverged, PretrainConfig, run
@@ -164,7 +165,7 @@ def pretrain(
         dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
         batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, smooth=smooth,
         use_valid_mask=valid_mask, augment=augment, eval_every=eval_every, checkpoint_every=checkpoint_every,
-        coords=coords, head_hidden=head_hidden,
+        coords=coords, head_hidden=head_hidden, head_dropout=head_dropout,
     )
     try:
         typer.echo(str(run(cfg)))
