@@ -21,6 +21,7 @@ class CorrespondenceSource:
     sigma: float = 0.0  # Gaussian offset noise, px
     coverage: float = 1.0  # probability that a correspondence is kept
     estimate: str = "gt"  # gt | dis | sift
+    mirror: bool = False  # test-time augmentation: average the outputs on the input and its mirror image
 
     def __post_init__(self):
         self._sift = None
@@ -44,10 +45,12 @@ class CorrespondenceSource:
                     src.coverage = float(o[8:])
                 elif o in ("dis", "sift", "gt"):
                     src.estimate = o
+                elif o == "mirror":
+                    src.mirror = True
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis or @sift") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift or @mirror") from None
         return src
 
     @property
@@ -59,6 +62,8 @@ class CorrespondenceSource:
             parts.append(f"coverage{self.coverage:g}")
         if self.smooth:
             parts.append(f"smooth{self.smooth}")
+        if self.mirror:
+            parts.append("mirror")
         return "@".join(parts)
 
     def apply(self, obs: dict, rng: np.random.Generator) -> np.ndarray:
@@ -183,9 +188,17 @@ class PolicyController:
             elif name == "prev_rgb":
                 views.append(image_input(self._prev if self._prev is not None else rgb))
         self._prev = rgb
+        if self.source.mirror:  # one batch of the views and their mirror images (map: du negated)
+            from train.data import mirror
+
+            flipped, _ = mirror(views, torch.zeros(1, dtype=torch.long), np.ones(1, bool), self.cfg)
+            views = [torch.cat([v, m], 0) for v, m in zip(views, flipped)]
         if self.cfg.name == "locomotion":
             views = [torch.cat(views, 1)]
         with torch.no_grad():
-            q = self.model(*[v.to(self.device) for v in views])[0].cpu().numpy()
+            out = self.model(*[v.to(self.device) for v in views])
+            if self.source.mirror:  # the mirrored world's action a is action 6 - a here
+                out = 0.5 * (out[:1] + out[1:].flip(1))
+            q = out[0].cpu().numpy()
         self.values = q.astype(np.float32)
         return int(np.argmax(q))

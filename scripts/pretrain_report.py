@@ -14,6 +14,7 @@ import torch
 
 from train.data import TrainData, model_inputs
 from train.models import load_model
+from train.pretrain import evaluate
 
 
 def oracle_gaps(root):
@@ -47,6 +48,7 @@ def main(val_root, *runs):
             "model": m.cfg.name,
             "frames": int(len(idx)),
             "accuracy": round(float((p == y).mean()), 4),
+            "accuracy_mirror_tta": round(evaluate(m, val, m.cfg, idx, "cpu")["accuracy_mirror_tta"], 4),
             "within_one_action": round(float((np.abs(p - y) <= 1).mean()), 4),
             "accuracy_clear_decisions": round(float((p == y)[clear].mean()), 4),
             "clear_fraction": round(float(clear.mean()), 4),

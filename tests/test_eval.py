@@ -240,3 +240,29 @@ def test_suite_table2_labels_finetune_runs_by_their_reward(eval_dataset, tiny_da
     assert "DistMinimize + d_polar" in md and "83.5" in md and "Progress + d_pose" in md and "54.9" in md
     with pytest.raises(Exception, match="not one"):
         EvalConfig(dataset=eval_dataset, out=tmp_path / "y", suite="table2", methods=[str(init)])
+
+
+def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
+    """With @mirror the policy averages its outputs on the map and on the mirrored map, so on the
+    mirrored observation it must output the same values in reverse action order (a -> 6 - a)."""
+    import torch
+
+    from eval.policy import CorrespondenceSource, PolicyController
+    from lvs.env import ServoNavEnv
+    from train.models import ModelConfig, build_model, save_model
+
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64, coords=True, head_hidden=16)).eval(), tmp_path / "m")
+    env = ServoNavEnv(resolution=64)
+    obs, _ = env.reset(seed=1)
+    env.close()
+    flipped = dict(obs, correspondence=obs["correspondence"][:, ::-1].copy())
+    flipped["correspondence"][..., 0] *= -1
+    plain, tta = PolicyController(tmp_path / "m"), PolicyController(tmp_path / "m", CorrespondenceSource.parse(["mirror"]))
+    assert tta.name == "m@mirror"
+    for pol in (plain, tta):
+        pol.reset(type("E", (), {"start_pose": (0.0, 0.0, 0.0)})())
+    v = [tta.values.copy() for o in (obs, flipped) if tta.act(o, {}) is not None]
+    np.testing.assert_allclose(v[1], v[0][::-1], rtol=1e-4, atol=1e-5)
+    p = [plain.values.copy() for o in (obs, flipped) if plain.act(o, {}) is not None]
+    assert not np.allclose(p[1], p[0][::-1], rtol=1e-4, atol=1e-5)  # a random net alone is not

@@ -178,10 +178,10 @@ def evaluate(model, data, cfg_model, frames: np.ndarray, device: str, batch: int
     import torch
     import torch.nn.functional as Fn
 
-    from train.data import model_inputs
+    from train.data import mirror, model_inputs
 
     model.eval()
-    correct, loss_sum = 0, 0.0
+    correct, correct_tta, loss_sum = 0, 0, 0.0
     with torch.no_grad():
         for i in range(0, len(frames), batch):
             idx = frames[i : i + batch]
@@ -190,8 +190,13 @@ def evaluate(model, data, cfg_model, frames: np.ndarray, device: str, batch: int
             logits = model(*x)
             loss_sum += float(Fn.cross_entropy(logits, y, reduction="sum"))
             correct += int((logits.argmax(1) == y).sum())
+            # test-time mirror augmentation: average with the outputs on the mirrored inputs
+            xm, _ = mirror(x, y, np.ones(len(idx), bool), cfg_model)
+            both = logits.log_softmax(1) + model(*xm).flip(1).log_softmax(1)
+            correct_tta += int((both.argmax(1) == y).sum())
     model.train()
-    return {"accuracy": correct / len(frames), "loss": loss_sum / len(frames)}
+    return {"accuracy": correct / len(frames), "loss": loss_sum / len(frames),
+            "accuracy_mirror_tta": correct_tta / len(frames)}
 
 
 def run(cfg: PretrainConfig) -> Path:
@@ -278,7 +283,8 @@ def run(cfg: PretrainConfig) -> Path:
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc:.2f}")
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(model, val, mcfg, vframes, cfg.device)
-                log({"step": step, "val_accuracy": ev["accuracy"], "val_loss": ev["loss"]})
+                log({"step": step, "val_accuracy": ev["accuracy"], "val_loss": ev["loss"],
+                     "val_accuracy_mirror_tta": ev["accuracy_mirror_tta"]})
                 bar.set_postfix(loss=f"{loss.item():.3f}", val_acc=f"{ev['accuracy']:.3f}")
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save_checkpoint(run_dir, model, opt, step, {k: v for k, v in full_cfg.items()})
