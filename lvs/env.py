@@ -82,6 +82,7 @@ class ServoNavEnv(gym.Env):
         self.episode: Episode | None = None
         self.world: World | None = None
         self._goal_view = None
+        self._start_view = None
 
     # ------------------------------------------------------------------ worlds
     def world_for(self, sid: str) -> World:
@@ -109,13 +110,15 @@ class ServoNavEnv(gym.Env):
                 self.rejections[why] += 1
                 continue
             grgb, dg = world.render(goal)
-            _, ds = world.render(start)
+            srgb, ds = world.render(start)
             ov = overlap(correspondence_map(ds, start, dg, goal, world.intrinsics))
             if ov < need:
                 self.rejections["low_overlap"] += 1
                 continue
             self.rejections["accepted"] += 1
-            self._goal_view = (sid, goal, grgb, dg)  # reset() reuses it instead of rendering again
+            # reset() reuses both renders instead of rendering again
+            self._goal_view = (sid, goal, grgb, dg)
+            self._start_view = (sid, start, srgb, ds)
             return Episode(sid, start, goal, overlap_px=ov, d_init=d_polar(start, goal))
         raise RuntimeError(f"no valid episode after {self.max_sample_tries} tries in {self.scene_ids}")
 
@@ -136,15 +139,20 @@ class ServoNavEnv(gym.Env):
         else:
             self.goal_rgb, self.goal_depth = self.world.render(self.goal)
         self._goal_view = None
+        start_view, self._start_view = self._start_view, None
         self.steps = 0
         self.d_init = self._dist_fn(self.pose, self.goal)
         self._d = self.d_init
         self.collided = False
-        obs = self._observe()
+        if start_view is not None and start_view[0] == ep.scene and tuple(start_view[1]) == self.pose:
+            obs = self._observe(start_view[2], start_view[3])
+        else:
+            obs = self._observe()
         return obs, self._info(success=False)
 
-    def _observe(self) -> dict:
-        rgb, depth = self.world.render(self.pose)
+    def _observe(self, rgb=None, depth=None) -> dict:
+        if rgb is None:
+            rgb, depth = self.world.render(self.pose)
         self._rgb = rgb
         cmap = correspondence_map(depth, self.pose, self.goal_depth, self.goal, self.world.intrinsics)
         # fresh goal arrays each step: callers may keep (and modify) what they were given
