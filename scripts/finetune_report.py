@@ -11,21 +11,21 @@ def pct(x):
 
 
 def main(runs):
-    print("| run | updates | before (short / long) | best (at update) | last (short / long) | last SPL | ms / update |")
-    print("|---|---|---|---|---|---|---|")
+    print("| run | updates | before (short / long) | best (at update) | last (short / long) | last SPL | ms / update | test success at each evaluation |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in map(Path, runs):
         rows = [json.loads(l) for l in (r / "metrics.jsonl").read_text().splitlines() if l.strip()]
         ev = [x for x in rows if "eval_success_rate" in x]
         ms = [x["update_ms"] for x in rows if "update_ms" in x]
         if not ev:
-            print(f"| {r.name} | – | no evaluations (run without --val) | | | | |")
+            print(f"| {r.name} | – | no evaluations (run without --val) | | | | | |")
             continue
         a, z = ev[0], ev[-1]
         best = max(ev, key=lambda x: x["eval_success_rate"])
         f = lambda x: f"{pct(x['eval_success_rate'])} ({pct(x['eval_success_rate_short'])} / {pct(x['eval_success_rate_long'])})"
         med = sorted(ms)[len(ms) // 2] if ms else float("nan")
         print(f"| {r.name} | {z['updates']} | {f(a)} | {pct(best['eval_success_rate'])} ({best['updates']}) | {f(z)} | "
-              f"{z['eval_spl']:.3f} | {med:.0f} |")
+              f"{z['eval_spl']:.3f} | {med:.0f} | {' → '.join(f'{100 * x["eval_success_rate"]:.0f}' for x in ev)} |")
 
 
 if __name__ == "__main__":
