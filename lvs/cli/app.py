@@ -236,7 +236,8 @@ _METHOD_HELP = (
     "Method, repeatable. oracle; ibvs (= ibvs-gt4-gtdepth); "
     + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
-    "@smoothK, @sigmaPX, @coverageP, @dis (e.g. runs/pretrain-lvs@smooth5@sigma8)."
+    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, and @mirror (test-time mirror augmentation) "
+    "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
 )
 
 
