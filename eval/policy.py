@@ -157,7 +157,8 @@ class PolicyController:
         self.device = device
         self.seed = seed
         tag = self.source.tag
-        self.name = run_dir.name + (f"@{tag}" if tag else "")
+        base = run_dir.name if run_dir.name != "best" else f"{run_dir.parent.name}-best"  # a finetune run's best/
+        self.name = base + (f"@{tag}" if tag else "")
         self.values = np.zeros(7, dtype=np.float32)
 
     @property

@@ -100,7 +100,7 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tmp_p
     r = _lvs("eval", "--dataset", test, "--out", res, "--method", out, "--method", f"{out}/best")
     assert r.returncode == 0, r.stderr[-2000:]
     methods = json.loads((res / "results.json").read_text())["methods"]
-    assert set(methods) == {"ft", "best"} and all(m["episodes"] == 3 for m in methods.values())
+    assert set(methods) == {"ft", "ft-best"} and all(m["episodes"] == 3 for m in methods.values())
 
 
 def test_finetune_bad_inputs(tiny_datasets, tmp_path):
