@@ -56,6 +56,7 @@ def test_pretrain_run_writes_the_run_directory(tiny_datasets, tmp_path, name):
     assert (out / "model.safetensors").exists() and (out / "config.json").exists()
     lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert any("val_accuracy" in l for l in lines) and any("loss" in l for l in lines)
+    assert all(0.0 <= l["val_accuracy_mirror_tta"] <= 1.0 for l in lines if "val_accuracy" in l)
     assert (out / "checkpoints" / "step-0000006").exists()
     assert list((out / "tb").iterdir())
     m = load_model(out)
