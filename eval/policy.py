@@ -189,17 +189,16 @@ class PolicyController:
             elif name == "prev_rgb":
                 views.append(image_input(self._prev if self._prev is not None else rgb))
         self._prev = rgb
-        if self.source.mirror:  # one batch of the views and their mirror images (map: du negated)
-            from train.data import mirror
-
-            flipped, _ = mirror(views, torch.zeros(1, dtype=torch.long), np.ones(1, bool), self.cfg)
-            views = [torch.cat([v, m], 0) for v, m in zip(views, flipped)]
         if self.cfg.name == "locomotion":
             views = [torch.cat(views, 1)]
+        views = [v.to(self.device) for v in views]
         with torch.no_grad():
-            out = self.model(*[v.to(self.device) for v in views])
-            if self.source.mirror:  # the mirrored world's action a is action 6 - a here
-                out = 0.5 * (out[:1] + out[1:].flip(1))
+            if self.source.mirror:
+                from train.data import mirror_average
+
+                out = mirror_average(self.model, views, self.cfg)
+            else:
+                out = self.model(*views)
             q = out[0].cpu().numpy()
         self.values = q.astype(np.float32)
         return int(np.argmax(q))

@@ -194,6 +194,18 @@ def mirror(views: list, actions, flip, cfg):
     return out, torch.where(f, 6 - actions, actions)
 
 
+def mirror_average(model, x: list, cfg, out=None):
+    """Test-time mirror augmentation: the mean of ``model``'s outputs on its inputs ``x`` (``out``,
+    if already computed) and on their mirror images, read with actions reversed (a -> 6 - a)."""
+    import torch
+
+    n = x[0].shape[0]
+    xm, _ = mirror(x, torch.zeros(n, dtype=torch.long), np.ones(n, bool), cfg)
+    if out is None:
+        out = model(*x)
+    return 0.5 * (out + model(*xm).flip(1))
+
+
 def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
     """The tensors ``cfg``'s model reads for frames ``idx`` (see ``ModelConfig.inputs``)."""
     import torch

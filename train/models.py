@@ -12,8 +12,8 @@ pool after the first conv is kept). Dropping the *latest* pools keeps the early 
 The action module flattens the 256 values and maps them to 7 outputs with one linear layer.
 
 Two options beyond the paper, for ``lvs`` (off by default, so the default is the paper's network):
-``coords`` appends two fixed channels holding each pixel's normalised ray slope ((u - cx)/f-like,
-in [-1, 1]) to the map: the flow a rotation or a translation causes depends on where in the image a
+``coords`` appends two fixed channels holding each pixel's column and row, scaled to [-1, 1], to
+the map: the flow a rotation or a translation causes depends on where in the image a
 pixel is, which a convolution cannot see otherwise; ``head_hidden`` > 0 puts one hidden ReLU layer of
 that width into the action module (``head_dropout`` on it).
 """

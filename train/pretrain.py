@@ -178,7 +178,7 @@ def evaluate(model, data, cfg_model, frames: np.ndarray, device: str, batch: int
     import torch
     import torch.nn.functional as Fn
 
-    from train.data import mirror, model_inputs
+    from train.data import mirror_average, model_inputs
 
     model.eval()
     correct, correct_tta, loss_sum = 0, 0, 0.0
@@ -190,10 +190,7 @@ def evaluate(model, data, cfg_model, frames: np.ndarray, device: str, batch: int
             logits = model(*x)
             loss_sum += float(Fn.cross_entropy(logits, y, reduction="sum"))
             correct += int((logits.argmax(1) == y).sum())
-            # test-time mirror augmentation: average with the outputs on the mirrored inputs
-            xm, _ = mirror(x, y, np.ones(len(idx), bool), cfg_model)
-            both = logits.log_softmax(1) + model(*xm).flip(1).log_softmax(1)
-            correct_tta += int((both.argmax(1) == y).sum())
+            correct_tta += int((mirror_average(model, x, cfg_model, logits).argmax(1) == y).sum())
     model.train()
     return {"accuracy": correct / len(frames), "loss": loss_sum / len(frames),
             "accuracy_mirror_tta": correct_tta / len(frames)}
