@@ -15,6 +15,7 @@ Workers are processes with one PyBullet client each.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import math
@@ -34,12 +35,12 @@ from lvs import __version__
 from lvs import features as F
 from lvs.camera import CAMERA_HEIGHT, check_resolution
 from lvs.errors import UserError
+from lvs.dataset import GENERATOR
 from lvs.proc import die_with_parent
 from lvs.geometry import ACTIONS, DEFAULT_MAX_STEPS, d_polar, range_class
 from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
 
 SPLIT_CODES = {"train": 0, "test": 1}
-GENERATOR = "lvs.datagen"
 MAX_PAIR_TRIES = 200
 
 
@@ -135,7 +136,7 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
                     F.CORRESPONDENCE: obs["correspondence"].astype(np.float16),
                     F.STATE: np.asarray(info["pose"], dtype=np.float32),
                     F.GOAL_POSE: np.asarray(info["goal"], dtype=np.float32),
-                    F.ORACLE_VALUES: np.asarray(controller.values, dtype=np.float32).copy(),
+                    F.ORACLE_VALUES: np.asarray(controller.explain().values, dtype=np.float32),
                     F.ACTION: np.array([action], dtype=np.int64),
                     F.REWARD: np.array([reward], dtype=np.float32),
                     F.DONE: np.array([terminated or truncated], dtype=bool),
@@ -228,7 +229,7 @@ def _worker_env(cfg: DatagenConfig):
 def _init_worker(q) -> None:
     global _QUEUE
     die_with_parent()
-    _quiet_libraries()
+    quiet_libraries().__enter__()  # a pool worker process of its own: quiet for its whole life
     _QUEUE = q
 
 
@@ -300,22 +301,46 @@ def _progress(cfg: DatagenConfig, done_eps: int):
                 dynamic_ncols=True, disable=False)
 
 
-def _quiet_libraries() -> None:
-    """LeRobot and HF datasets print a progress bar per episode and per merge step; keep only ours."""
+@contextlib.contextmanager
+def quiet_libraries():
+    """LeRobot and HF datasets print a progress bar per episode and per merge step; keep only ours.
+    Every process-wide setting changed here (``TQDM_DISABLE``, the root logger's level, HF datasets'
+    progress bars) is restored on exit, so a stage that runs after datagen in the same process (the
+    demo's pretrain and finetune) keeps its progress bars and logging."""
     import logging
 
-    os.environ["TQDM_DISABLE"] = "1"  # read by tqdm bars we don't create (ours passes disable=False)
-    logging.getLogger().setLevel(logging.WARNING)
+    saved_env = os.environ.get("TQDM_DISABLE")
+    root = logging.getLogger()
+    saved_level = root.level
+    hf = None
     try:
-        import datasets
+        import datasets as hf  # Hugging Face datasets (LeRobot's dependency), not our datasets/ folder
 
-        datasets.disable_progress_bars()
+        hf_was_enabled = hf.is_progress_bar_enabled()
     except Exception:  # pragma: no cover
-        pass
+        hf = None
+    os.environ["TQDM_DISABLE"] = "1"  # read by tqdm bars we don't create (ours passes disable=False)
+    root.setLevel(logging.WARNING)
+    if hf is not None:
+        hf.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if saved_env is None:
+            os.environ.pop("TQDM_DISABLE", None)
+        else:
+            os.environ["TQDM_DISABLE"] = saved_env
+        root.setLevel(saved_level)
+        if hf is not None and hf_was_enabled:
+            hf.enable_progress_bars()
 
 
 def run(cfg: DatagenConfig) -> Path:
-    _quiet_libraries()
+    with quiet_libraries():
+        return _run(cfg)
+
+
+def _run(cfg: DatagenConfig) -> Path:
     mode = check_out(cfg)
     lock = _prepare_work(cfg)
     try:

@@ -26,12 +26,11 @@ from __future__ import annotations
 import math
 import zlib
 
-import cv2
-
 import numpy as np
 
 from lvs.camera import Intrinsics
-from lvs.controllers import STOP
+from lvs.controllers import STOP, Explanation
+from lvs.sources import KEYPOINTS, KeypointMatcher
 from lvs.geometry import HEADING_OFFSETS, STEP_FORWARD
 
 FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")
@@ -79,14 +78,8 @@ class IBVS:
         self.seed = seed
         self.dense_stride = dense_stride
         self.K: Intrinsics | None = None
-        self._detector = None
-        if features == "sift":
-            self._detector, self._norm = cv2.SIFT_create(), cv2.NORM_L2
-        elif features == "orb":
-            self._detector, self._norm = cv2.ORB_create(nfeatures=500, fastThreshold=5, edgeThreshold=8, patchSize=15), cv2.NORM_HAMMING
-        elif features == "akaze":
-            self._detector, self._norm = cv2.AKAZE_create(threshold=1e-4), cv2.NORM_HAMMING
-        self.values = np.zeros(len(HEADING_OFFSETS), dtype=np.float32)
+        self._matcher = KeypointMatcher(features) if features in KEYPOINTS else None
+        self._values = np.zeros(len(HEADING_OFFSETS), dtype=np.float32)
 
     def reset(self, episode) -> None:
         self.rng = np.random.default_rng([self.seed, zlib.crc32(episode.scene.encode())])  # hash() is salted per process
@@ -94,7 +87,11 @@ class IBVS:
 
     def reset_goal(self) -> None:
         """Forget the goal image's keypoints (detected once per goal)."""
-        self._goal_kp = None
+        if self._matcher is not None:
+            self._matcher.reset_goal()
+
+    def explain(self) -> Explanation:
+        return Explanation(self._values.copy())
 
     # ------------------------------------------------------------------ features
     def matches(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -113,26 +110,7 @@ class IBVS:
                 sel = _nms_top(cur, mag, 4, min_dist=n / 16)
                 cur, goal = cur[sel], goal[sel]
             return cur, goal
-        g0 = cv2.cvtColor(obs["rgb"], cv2.COLOR_RGB2GRAY)
-        g1 = cv2.cvtColor(obs["goal_rgb"], cv2.COLOR_RGB2GRAY)
-        if self._goal_kp is None:
-            self._goal_kp = self._detector.detectAndCompute(g1, None)
-        kp0, d0 = self._detector.detectAndCompute(g0, None)
-        kp1, d1 = self._goal_kp
-        if d0 is None or d1 is None or len(kp0) < 4 or len(kp1) < 4:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        pairs = cv2.BFMatcher(self._norm).knnMatch(d0, d1, k=2)
-        good = [m for m in (p for p in pairs if len(p) == 2) if m[0].distance < 0.8 * m[1].distance]
-        if len(good) < 8:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        cur = np.array([kp0[m[0].queryIdx].pt for m in good])
-        goal = np.array([kp1[m[0].trainIdx].pt for m in good])
-        # geometric verification: epipolar RANSAC (the scene is not planar)
-        _, mask = cv2.findFundamentalMat(cur, goal, cv2.FM_RANSAC, 1.0 * n / 128, 0.99)
-        if mask is None:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        inl = mask.ravel().astype(bool)
-        return cur[inl], goal[inl]
+        return self._matcher.match(obs["rgb"], obs["goal_rgb"])
 
     def _depths(self, obs: dict, cur: np.ndarray) -> np.ndarray:
         if self.depth == "constdepth":
@@ -175,5 +153,5 @@ class IBVS:
         _, th_dot = cmd
         dtheta = float(np.clip(th_dot, -math.pi / 4, math.pi / 4))
         offs = np.asarray(HEADING_OFFSETS)
-        self.values = -np.abs(offs - dtheta).astype(np.float32)
-        return int(np.argmax(self.values))
+        self._values = -np.abs(offs - dtheta).astype(np.float32)
+        return int(np.argmax(self._values))

@@ -20,15 +20,9 @@ import numpy as np
 from eval.ibvs import DEPTHS, FEATURES, IBVS
 from lvs.metrics import summarize
 from lvs.controllers import Oracle
-from lvs.episodes import Episode
 from lvs.errors import UserError
 
 IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
-METHOD_HELP = (
-    "oracle | ibvs (= ibvs-gt4-gtdepth) | ibvs-FEATURES-DEPTH with FEATURES in "
-    + ", ".join(FEATURES) + " and DEPTH in " + ", ".join(DEPTHS)
-    + " | a run directory (lvs pretrain), optionally with correspondence options RUN@smoothK@sigmaPX@coverageP@dis@sift"
-)
 
 
 def make_controller(method: str, resolution: int, seed: int = 0):
@@ -44,9 +38,10 @@ def make_controller(method: str, resolution: int, seed: int = 0):
     path, *opts = method.split("@")
     if not Path(path).exists():
         raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")
-    from eval.policy import CorrespondenceSource, PolicyController
+    from lvs.sources import CorrespondenceSource
+    from train.policy import PolicyController
 
-    ctrl = PolicyController(Path(path), CorrespondenceSource.parse(opts) if opts else None, seed=seed)
+    ctrl = PolicyController.from_run(Path(path), CorrespondenceSource.parse(opts) if opts else None, seed=seed)
     if ctrl.resolution != resolution:
         raise UserError(f"{path} was trained at {ctrl.resolution}x{ctrl.resolution} but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of the policy's resolution")
@@ -93,23 +88,23 @@ def run(cfg: EvalConfig) -> dict:
     """Evaluate every method; write the outputs; return the results dict."""
     from tqdm import tqdm
 
+    from lvs.dataset import load_episodes
     from lvs.env import ServoNavEnv
     from lvs.rollout import run_episode
-    from train.data import dataset_meta
+    from train.policy import PolicyController
 
-    meta = dataset_meta(cfg.dataset)
-    res = int(meta["resolution"])
-    if meta["split"] != "test":
-        print(f"lvs: warning: {cfg.dataset} is a {meta['split']} split; scores on training scenes are not held-out", file=sys.stderr)
-    episodes = [Episode.from_dict(e) for e in meta["episodes"]][: cfg.episodes]
+    eset = load_episodes(cfg.dataset, cfg.episodes)
+    res, episodes = eset.resolution, eset.episodes
+    if eset.split != "test":
+        print(f"lvs: warning: {cfg.dataset} is a {eset.split} split; scores on training scenes are not held-out", file=sys.stderr)
     controllers = [make_controller(m, res, cfg.seed) for m in cfg.methods]  # validate all before any work
     names = []
     for m, c in zip(cfg.methods, controllers):
         n = m if (m == "oracle" or m.startswith("ibvs")) else c.name
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
-    env = ServoNavEnv(scenes=sorted({e.scene for e in episodes}), resolution=res, max_steps=int(meta["max_steps"]))
-    results = {"methods": {}, "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
+    env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
+    results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
                "resolution": res, "episodes": len(episodes)}
     rows, records_by, videos = [], {}, {}
     for name, ctrl in zip(names, controllers):
@@ -135,7 +130,7 @@ def run(cfg: EvalConfig) -> dict:
                          "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
                          "path_length_m": round(rec.path_length, 3)})
         summary = summarize(recs)
-        if hasattr(ctrl, "cfg"):
+        if isinstance(ctrl, PolicyController):
             summary["model"] = ctrl.cfg.name
         summary["seconds"] = round(time.perf_counter() - t0, 1)
         results["methods"][name] = summary

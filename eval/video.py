@@ -67,8 +67,8 @@ class EpisodeRecorder:
         self.caption = ""
 
     def on_step(self, obs, info, action, reward, terminated, truncated, next_info, controller) -> None:
-        values = getattr(controller, "values", np.zeros(7))
-        cmap = getattr(controller, "last_correspondence", None)
+        why = controller.explain()
+        values, cmap = why.values, why.correspondence
         d = info.get("d_polar", float("nan"))
         cap = f"{self.caption}  step {info['steps'] + 1}  d_polar {d:.2f}"
         if terminated or truncated:

@@ -1,24 +1,37 @@
 """The Controller protocol and the oracle (expert).
 
-Every controller - the oracle, IBVS, the pretrained networks and the DQN - has ``reset(episode)`` and
-``act(observation, info) -> action index``. The oracle sees the true poses in ``info``; learned
-controllers look only at ``observation``.
+Every controller - the oracle, IBVS, the pretrained networks and the DQN - has ``reset(episode)``,
+``act(observation, info) -> action index`` and ``explain() -> Explanation``: what it based its last
+action on (its 7 per-action values and, for controllers that read one, the correspondence map it
+saw), which datagen stores and the Figure-1 videos draw. The oracle sees the true poses in ``info``;
+learned controllers look only at ``observation``.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from lvs.episodes import Episode
-from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS, polar_errors
+from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS, d_polar, polar_errors
 from lvs.scenes import OCC_RESOLUTION, ROBOT_RADIUS, Scene, load_scene
 
 
 #: What a controller returns to stop the robot (IBVS's stopping rule); the episode ends there.
 STOP = -1
+
+
+@dataclass
+class Explanation:
+    """What a controller based its last action on."""
+
+    #: the 7 per-action values of the last ``act`` (higher is preferred; argmax is the action taken)
+    values: np.ndarray
+    #: the correspondence map (H x W x 3, CONTRACTS §2) the controller saw, if it reads one
+    correspondence: np.ndarray | None = None
 
 
 class Controller(Protocol):
@@ -30,22 +43,9 @@ class Controller(Protocol):
         """An action index in 0..6, or ``STOP``."""
         ...
 
-
-def _wrap_arr(a: np.ndarray) -> np.ndarray:
-    return np.pi - np.mod(np.pi - a, 2 * np.pi)
-
-
-def d_polar_batch(poses: np.ndarray, goal) -> np.ndarray:
-    """Vectorised ``lvs.geometry.d_polar`` over ``(N, 3)`` poses."""
-    dx, dy = goal[0] - poses[:, 0], goal[1] - poses[:, 1]
-    rho = np.hypot(dx, dy)
-    bearing = np.arctan2(dy, dx)
-    alpha = _wrap_arr(bearing - poses[:, 2])
-    beta = _wrap_arr(goal[2] - bearing)
-    small = rho < 0.05
-    alpha = np.where(small, 0.0, alpha)
-    beta = np.where(small, _wrap_arr(goal[2] - poses[:, 2]), beta)
-    return rho + 0.4 * np.abs(np.sin(alpha / 2)) + 0.4 * np.abs(np.sin(beta / 2))
+    def explain(self) -> Explanation:
+        """What the last ``act`` was based on."""
+        ...
 
 
 class Oracle:
@@ -61,7 +61,7 @@ class Oracle:
       learnable function of the relative goal pose; the look-ahead overrides it where the proposal
       is clearly worse (a wall ahead, overshooting the goal).
 
-    ``values`` after ``act`` holds the 7 per-action values of the last step.
+    ``explain().values`` after ``act`` holds the 7 per-action values of the last step.
     """
 
     name = "oracle"
@@ -79,17 +79,13 @@ class Oracle:
         self._offs = offs[seqs]  # (S, horizon)
         self._cum = np.cumsum(self._offs, axis=1)
         self._scene: Scene | None = None
-        self.values = np.zeros(NUM_ACTIONS, dtype=np.float32)
+        self._values = np.zeros(NUM_ACTIONS, dtype=np.float32)
 
     def reset(self, episode: Episode) -> None:
         if self._scene is None or self._scene.scene_id != episode.scene:
             self._scene = load_scene(episode.scene)
             self._clear = self._scene.clearance_map
         self._goal = episode.goal_pose
-
-    def set_scene(self, scene: Scene) -> None:
-        self._scene = scene
-        self._clear = scene.clearance_map
 
     def _blocked(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         c = self._clear
@@ -105,7 +101,7 @@ class Oracle:
         y = y0 + STEP_FORWARD * np.cumsum(np.sin(th), axis=1)
         S, H = th.shape
         flat = np.stack([x.ravel(), y.ravel(), th.ravel()], 1)
-        d = d_polar_batch(flat, goal).reshape(S, H)
+        d = d_polar(flat, goal).reshape(S, H)
         rho = np.hypot(goal[0] - x, goal[1] - y)
         blocked = self._blocked(x.ravel(), y.ravel()).reshape(S, H)
         # first index where success / collision occurs (H if never)
@@ -130,5 +126,8 @@ class Oracle:
         goal = info.get("goal", self._goal)
         v = self.action_values(pose, goal)
         v = v - self.smooth_weight * np.abs(np.asarray(HEADING_OFFSETS) - self.proposal(pose, goal))
-        self.values = v.astype(np.float32)
-        return int(np.argmax(self.values))
+        self._values = v.astype(np.float32)
+        return int(np.argmax(self._values))
+
+    def explain(self) -> Explanation:
+        return Explanation(self._values.copy())

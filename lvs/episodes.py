@@ -77,8 +77,3 @@ class RejectionStats(Counter):
     @property
     def rejected(self) -> int:
         return sum(v for k, v in self.items() if k != "accepted")
-
-    @property
-    def rate(self) -> float:
-        tot = self.rejected + self.get("accepted", 0)
-        return self.rejected / tot if tot else 0.0

@@ -31,6 +31,8 @@ DEFAULT_MAX_STEPS = 50
 SHORT_MAX_STEPS = 10
 LONG_MIN_STEPS = 15
 _RHO_SMALL = 0.05
+#: Weight of each chord angle in d_polar (CONTRACTS §1).
+POLAR_WEIGHT = 0.2
 
 
 def wrap(a: float) -> float:
@@ -41,9 +43,9 @@ def wrap(a: float) -> float:
     return w - math.pi
 
 
-def chord(a: float) -> float:
-    """Chord length of an angle on the unit circle, ``2|sin(a/2)|`` (smooth, wrap-free)."""
-    return 2.0 * abs(math.sin(a / 2.0))
+def chord(a):
+    """Chord length of an angle on the unit circle, ``2|sin(a/2)|`` (smooth, wrap-free); elementwise on arrays."""
+    return 2.0 * np.abs(np.sin(np.asarray(a) / 2.0))
 
 
 def step_pose(pose, action: int) -> tuple[float, float, float]:
@@ -55,21 +57,33 @@ def step_pose(pose, action: int) -> tuple[float, float, float]:
     return (x + STEP_FORWARD * math.cos(th2), y + STEP_FORWARD * math.sin(th2), th2)
 
 
-def polar_errors(pose, goal) -> tuple[float, float, float]:
-    """``(rho, alpha, beta)`` of the goal in the robot's frame, with the small-rho rule of CONTRACTS §1."""
-    x, y, th = pose
-    xg, yg, thg = goal
-    rho = math.hypot(xg - x, yg - y)
-    if rho < _RHO_SMALL:
-        return rho, 0.0, wrap(thg - th)
-    bearing = math.atan2(yg - y, xg - x)
-    return rho, wrap(bearing - th), wrap(thg - bearing)
+def _wrap_array(a):
+    return np.pi - np.mod(np.pi - a, 2 * np.pi)
 
 
-def d_polar(pose, goal) -> float:
-    """``rho + 0.2 chord(alpha) + 0.2 chord(beta)`` (the paper's d_polar with chord angles)."""
+def polar_errors(pose, goal):
+    """``(rho, alpha, beta)`` of the goal in the robot's frame, with the small-rho rule of CONTRACTS §1:
+    floats for one pose, arrays for an ``(N, 3)`` array of poses (the oracle's look-ahead)."""
+    p = np.asarray(pose, dtype=float)
+    one = p.ndim == 1
+    p = p.reshape(-1, 3)
+    dx, dy = goal[0] - p[:, 0], goal[1] - p[:, 1]
+    rho = np.hypot(dx, dy)
+    bearing = np.arctan2(dy, dx)
+    small = rho < _RHO_SMALL
+    alpha = np.where(small, 0.0, _wrap_array(bearing - p[:, 2]))
+    beta = np.where(small, _wrap_array(goal[2] - p[:, 2]), _wrap_array(goal[2] - bearing))
+    if one:
+        return float(rho[0]), float(alpha[0]), float(beta[0])
+    return rho, alpha, beta
+
+
+def d_polar(pose, goal):
+    """``rho + 0.2 chord(alpha) + 0.2 chord(beta)`` (the paper's d_polar with chord angles): a float
+    for one pose, an array for an ``(N, 3)`` array of poses."""
     rho, alpha, beta = polar_errors(pose, goal)
-    return rho + 0.2 * chord(alpha) + 0.2 * chord(beta)
+    d = rho + POLAR_WEIGHT * chord(alpha) + POLAR_WEIGHT * chord(beta)
+    return float(d) if np.ndim(d) == 0 else d
 
 
 def d_pose(pose, goal) -> float:
@@ -119,11 +133,3 @@ def range_class(oracle_steps: int) -> str:
     if oracle_steps >= LONG_MIN_STEPS:
         return "long"
     return "mid"
-
-
-def relative_pose(pose, goal) -> np.ndarray:
-    """Goal pose expressed in the frame of ``pose``: ``(dx_forward, dy_left, dtheta)``."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    dx, dy = goal[0] - x, goal[1] - y
-    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap(goal[2] - th)])

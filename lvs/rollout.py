@@ -61,3 +61,8 @@ def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook
     rec.final_position_error_m = position_error(info["pose"], info["goal"])
     rec.final_heading_error_rad = heading_error(info["pose"], info["goal"])
     return rec
+
+
+def run_episodes(env, controller: Controller, episodes: list[Episode]) -> list[EpisodeRecord]:
+    """:func:`run_episode` of ``controller`` on each of ``episodes``, in order."""
+    return [run_episode(env, controller, ep) for ep in episodes]

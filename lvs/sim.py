@@ -48,16 +48,11 @@ from lvs.camera import (
     renderer_intrinsics,
     zbuffer_to_depth,
 )
+from lvs.cache import cache_dir
 from lvs.scenes import TEXTURE_TILE_M, Box, Scene
 from lvs.textures import TextureSpec, make_texture
 
 LIGHT_DIRECTION = (0.6, 0.35, 0.7)  # oblique, so walls of different orientation differ in shade
-
-
-def cache_dir() -> Path:
-    d = Path(os.environ.get("LVS_CACHE", Path.home() / ".cache" / "lvs"))
-    d.mkdir(parents=True, exist_ok=True)
-    return d
 
 
 def texture_file(spec: TextureSpec) -> Path:
@@ -184,14 +179,6 @@ class World:
         depth = zbuffer_to_depth(np.asarray(zbuf, dtype=np.float32).reshape(n, n))
         return np.ascontiguousarray(rgb), depth
 
-    def add_marker(self, position, radius: float = 0.03, rgba=(1, 0, 0, 1)) -> int:
-        """A small sphere (used by the calibration test)."""
-        vs = p.createVisualShape(p.GEOM_SPHERE, radius=radius, rgbaColor=rgba, physicsClientId=self.client)
-        return p.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, basePosition=position, physicsClientId=self.client)
-
-    def remove_body(self, body: int) -> None:
-        p.removeBody(body, physicsClientId=self.client)
-
     def close(self) -> None:
         if self.client is not None and p.isConnected(self.client):
             p.disconnect(self.client)
@@ -202,7 +189,3 @@ class World:
             self.close()
         except Exception:
             pass
-
-
-def numpy_enabled() -> bool:
-    return bool(p.isNumpyEnabled())

@@ -165,7 +165,7 @@ def _agreement(est, gt):
 
 
 def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
-    from eval.policy import dis_correspondence
+    from lvs.sources import dis_correspondence
 
     errs = []
     for rgb, grgb, gt in _gt_view_pairs(textured_scene, 3):
@@ -176,7 +176,7 @@ def test_dis_correspondence_agrees_with_ground_truth(textured_scene):
 
 
 def test_sift_densified_correspondence_agrees_with_ground_truth(textured_scene):
-    from eval.policy import CorrespondenceSource
+    from lvs.sources import CorrespondenceSource
 
     src = CorrespondenceSource.parse(["sift"])
     rng = np.random.default_rng(5)
@@ -247,8 +247,9 @@ def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
     mirrored observation it must output the same values in reverse action order (a -> 6 - a)."""
     import torch
 
-    from eval.policy import CorrespondenceSource, PolicyController
     from lvs.env import ServoNavEnv
+    from lvs.sources import CorrespondenceSource
+    from train.policy import PolicyController
     from train.models import ModelConfig, build_model, save_model
 
     torch.manual_seed(0)
@@ -258,11 +259,18 @@ def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
     env.close()
     flipped = dict(obs, correspondence=obs["correspondence"][:, ::-1].copy())
     flipped["correspondence"][..., 0] *= -1
-    plain, tta = PolicyController(tmp_path / "m"), PolicyController(tmp_path / "m", CorrespondenceSource.parse(["mirror"]))
+    plain = PolicyController.from_run(tmp_path / "m")
+    tta = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["mirror"]))
     assert tta.name == "m@mirror"
     for pol in (plain, tta):
         pol.reset(type("E", (), {"start_pose": (0.0, 0.0, 0.0)})())
-    v = [tta.values.copy() for o in (obs, flipped) if tta.act(o, {}) is not None]
+    v = []
+    for o in (obs, flipped):
+        assert 0 <= tta.act(o, {}) < 7
+        v.append(tta.explain().values)
     np.testing.assert_allclose(v[1], v[0][::-1], rtol=1e-4, atol=1e-5)
-    p = [plain.values.copy() for o in (obs, flipped) if plain.act(o, {}) is not None]
+    p = []
+    for o in (obs, flipped):
+        assert 0 <= plain.act(o, {}) < 7
+        p.append(plain.explain().values)
     assert not np.allclose(p[1], p[0][::-1], rtol=1e-4, atol=1e-5)  # a random net alone is not

@@ -25,7 +25,7 @@ def _one_line_exit2(r, needle):
 
 
 def test_replay_buffer_links_next_frames_per_stream_and_wraps():
-    from train.finetune import ReplayBuffer
+    from train.replay import ReplayBuffer
 
     buf = ReplayBuffer(8, {"x": ((1,), np.float32)}, streams=2)  # 4 slots per stream
     ob = lambda v: {"x": np.array([v], np.float32)}
@@ -89,7 +89,7 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tmp_p
     assert all(a >= b for a, b in zip(eps, eps[1:]))  # epsilon keeps decaying across the resume
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert (out / "best" / "model.safetensors").exists()
-    assert (out / "value.safetensors").exists() and (out / "checkpoints" / "update-0000300" / "target_value.safetensors").exists()
+    assert (out / "qnet.safetensors").exists() and (out / "checkpoints" / "update-0000300" / "target.safetensors").exists()
     assert json.loads((out / "config.json").read_text())["kind"] == "lvs-finetune"
     # the run's model reloads to bit-identical outputs of its last checkpoint
     a, b = load_model(out), load_model(out / "checkpoints" / "update-0000300")

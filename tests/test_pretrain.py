@@ -82,13 +82,12 @@ def test_resume_after_kill_continues_from_last_checkpoint(tiny_datasets, tmp_pat
     assert done, "no checkpoint before the kill"
     last = int(done[-1].split("-")[1])
     assert last < 60
-    n_before = len((out / "metrics.jsonl").read_text().splitlines())
     r = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
-    resumed = [l["step"] for l in lines[n_before:]]
-    assert resumed[0] == last + 10  # logging every 10 steps: the first new line is right after the checkpoint
-    assert resumed[-1] == 60
+    # every logged step once, in order: the rows the killed run wrote after its last checkpoint
+    # were dropped and written again by the resumed run
+    assert [l["step"] for l in lines if "loss" in l] == list(range(10, 61, 10))
     assert json.loads((out / "checkpoints" / "step-0000060" / "state.json").read_text())["step"] == 60
 
 

@@ -76,52 +76,72 @@ def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last:
     """Median ms of one full DQN update (target + double-DQN passes, Huber, clamp, RMSprop)."""
     import torch
 
-    from train.data import ONLINE_ARRAYS
-    from train.finetune import FinetuneConfig, QFunction, dqn_update
-    from train.models import ModelConfig, build_model
+    from train import dqn
+    from train.configs import FinetuneConfig, ModelConfig
+    from train.models import build_model
+    from train.qnet import QNetwork
 
-    cfg = FinetuneConfig(out="/nonexistent", model="lvs", batch_size=batch, learning_starts=batch)
-    model, target = build_model(ModelConfig(resolution=resolution)), build_model(ModelConfig(resolution=resolution))
-    target.load_state_dict(model.state_dict())
-    target.eval()
-    cb = batch if compile else None
-    q = QFunction(model, amp, channels_last, "cpu", cb, dueling=True)
-    qt = QFunction(target, amp, channels_last, "cpu", cb, dueling=True)
-    qt.load_from(q)
-    params = q.parameters()
-    opt = torch.optim.RMSprop(params, lr=cfg.lr)
+    cfg = FinetuneConfig(out="/nonexistent", model="lvs", resolution=resolution, batch_size=batch, learning_starts=batch)
+    kw = dict(dueling=True, amp=amp, channels_last=channels_last, compile_batch=batch if compile else None)
+    q = QNetwork(build_model(ModelConfig(resolution=resolution)), **kw)
+    q_target = QNetwork(build_model(ModelConfig(resolution=resolution)), **kw)
+    dqn.hard_update(q_target, q)
+    q_target.eval()
+    opt = torch.optim.RMSprop(q.trainable(), lr=cfg.lr)
     rng = np.random.default_rng(0)
 
     def arrays():
-        c = rng.normal(0, 8, (batch, resolution, resolution, 3)).astype(ONLINE_ARRAYS["corr"][0])
+        c = rng.normal(0, 8, (batch, resolution, resolution, 3)).astype(np.float16)
         c[..., 2] = 1
-        return {"corr": c}
+        return {"correspondence": c}
 
     b = (arrays(), rng.integers(0, 7, batch), rng.random(batch, dtype=np.float32) * 0.1, rng.random(batch) < 0.1, arrays())
     warm = 3 if compile else 1
     times = []
     for i in range(reps + warm):
         t0 = time.perf_counter()
-        dqn_update(q, qt, opt, params, b, cfg)
+        dqn.td_update(q, q_target, opt, b, cfg)
         if i >= warm:
             times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e3)
 
 
+def _collector_steps_per_s(cfg, resolution: int, n_workers: int, seconds: float, act) -> float:
+    """The finetune's own collector (``train.envpool.Collector``) without updates: env workers step
+    round-robin, this process acts (epsilon 0.3) and stores every observation in the replay buffer.
+    The clock starts once every worker has delivered its first observation."""
+    from train.envpool import Collector, env_kwargs, make_envs
+    from train.inputs import online_shapes
+    from train.replay import ReplayBuffer
+
+    mcfg = cfg.model_config
+    envs = make_envs(n_workers, env_kwargs(cfg, resolution), mcfg, 0, 0)
+    buf = ReplayBuffer(4096, online_shapes(mcfg), streams=n_workers)
+    col = Collector(envs, buf, act, lambda t: 0.3, 0, {"env_steps": 0, "episodes": 0})
+    try:
+        while any(o is None for o in col.obs) or col.i != 0:
+            col.next()
+        steps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            steps += col.next().stepped
+        return steps / (time.perf_counter() - t0)
+    finally:
+        col.close()
+
+
 def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, compile: bool = True) -> dict:
-    """Finetune figures: the collector's env steps/s - the training path without updates: env
-    worker processes stepping round-robin while this process acts (epsilon-greedy) and stores each
-    observation in the replay buffer - with 1 and 2 workers, beside the bare render fps of one
-    process (measured before and after); ms per DQN update at batch 128 for each CPU variant tried
-    (float32, channels-last, + bfloat16 autocast, + torch.compile); the extrapolated hours of the
-    paper's 50k updates."""
+    """Finetune figures: the collector's env steps/s - the training path without updates - with 1
+    and 2 workers, beside the bare render fps of one process (measured before and after); ms per
+    DQN update at batch 128 for each CPU variant tried (float32, channels-last, + bfloat16
+    autocast, + torch.compile); the extrapolated hours of the paper's 50k updates."""
     import torch
 
     from lvs.scenes import default_scene_ids, load_scene
     from lvs.sim import World
-    from train.data import ONLINE_ARRAYS
-    from train.finetune import EnvWorker, FinetuneConfig, QFunction, ReplayBuffer, _env_kwargs
-    from train.models import ModelConfig, build_model
+    from train import dqn
+    from train.configs import FinetuneConfig, ModelConfig
+    from train.models import build_model
+    from train.qnet import QNetwork
 
     world = World(load_scene(default_scene_ids("train")[0]), resolution)
     rng = np.random.default_rng(0)
@@ -134,59 +154,19 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
             k += 1
         return k / (time.perf_counter() - t0)
 
-    model = build_model(ModelConfig(resolution=resolution)).eval()
-    q = QFunction(model, True, True, "cpu")
+    q = QNetwork(build_model(ModelConfig(resolution=resolution)), dueling=True, amp=True, channels_last=True).eval()
+
+    def act(arrays: dict) -> int:
+        with torch.inference_mode():
+            return int(dqn.q_values(q, {k: v[None] for k, v in arrays.items()})[0].argmax())
+
     # one scene, as the render figure: a worker loads each scene it meets once (~1 s), which a long
     # run amortises but a few seconds of benchmark would not
-    cfg = FinetuneConfig(out="/nonexistent", model="lvs", max_steps=50, scenes=[default_scene_ids("train")[0]])
-
-    def collector(n_workers: int, sec: float) -> float:
-        """The training path without updates: env workers step round-robin, this process acts
-        (epsilon 0.3) and stores every observation in the replay buffer."""
-        envs = [EnvWorker(_env_kwargs(cfg, resolution), "lvs", 0, 0) for _ in range(n_workers)]
-        buf = ReplayBuffer(4096, {"corr": ((resolution, resolution, 3), ONLINE_ARRAYS["corr"][0])}, streams=n_workers)
-        started = 0
-        for w in envs:
-            w.send("reset", started)
-            started += 1
-        resetting = [True] * n_workers
-        obs = [None] * n_workers
-        a_sent = [None] * n_workers
-        steps, i, t0 = 0, 0, None
-        while t0 is None or time.perf_counter() - t0 < sec:
-            out = envs[i].recv()
-            if resetting[i]:
-                obs[i] = out[0]
-                buf.start(obs[i], i)
-            else:
-                obs[i], r, term, trunc, _ = out
-                buf.add(a_sent[i], r, term, obs[i], i)
-                steps += 1 if t0 is not None else 0
-                if term or trunc:
-                    envs[i].send("reset", started)
-                    started += 1
-                    resetting[i] = True
-                    i = (i + 1) % n_workers
-                    continue
-            if t0 is None and all(o is not None for o in obs):
-                t0 = time.perf_counter()  # every worker is up: start the clock
-            if rng.random() < 0.3:
-                a = int(rng.integers(7))
-            else:
-                with torch.inference_mode():
-                    a = int(q({"corr": obs[i]["corr"][None]})[0].argmax())
-            a_sent[i] = a
-            envs[i].send("step", a)
-            resetting[i] = False
-            i = (i + 1) % n_workers
-        rate = steps / (time.perf_counter() - t0)
-        for w in envs:
-            w.close()
-        return rate
-
+    cfg = FinetuneConfig(out="/nonexistent", model="lvs", resolution=resolution, max_steps=50,
+                         scenes=[default_scene_ids("train")[0]])
     r0 = bare_render_fps(seconds / 2)
-    c1 = collector(1, seconds)
-    c2 = collector(2, seconds)
+    c1 = _collector_steps_per_s(cfg, resolution, 1, seconds, act)
+    c2 = _collector_steps_per_s(cfg, resolution, 2, seconds, act)
     r1 = bare_render_fps(seconds / 2)
     world.close()
     render = (r0 + r1) / 2

@@ -10,7 +10,6 @@ dataset changes.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,26 +18,11 @@ import cv2
 import numpy as np
 
 from lvs import features as F
+from lvs.cache import cache_dir
 from lvs.correspondence import smooth as smooth_map
-from lvs.errors import UserError
-from lvs.sim import cache_dir
+from lvs.dataset import dataset_meta
 
 CACHE_VERSION = 1
-
-
-def dataset_meta(root: Path) -> dict:
-    """``meta/lvs.json`` of an lvs dataset, or a UserError naming what is wrong."""
-    root = Path(root)
-    if not root.exists():
-        raise UserError(f"dataset {root} does not exist; make one with `lvs datagen --out {root}`")
-    try:
-        meta = json.loads((root / "meta" / "lvs.json").read_text())
-        json.loads((root / "meta" / "info.json").read_text())
-    except (OSError, ValueError):
-        raise UserError(f"{root} is not an lvs dataset (no meta/lvs.json + meta/info.json); point at a `lvs datagen` output") from None
-    if meta.get("generator", {}).get("name") != "lvs.datagen":
-        raise UserError(f"{root} was not written by lvs datagen; point at a `lvs datagen` output")
-    return meta
 
 
 def _cache_key(root: Path) -> str:
@@ -161,102 +145,20 @@ class TrainData:
         return np.arange(len(self))
 
 
-def image_input(x: np.ndarray):
-    import torch
-
-    t = torch.from_numpy(np.ascontiguousarray(x)).permute(0, 3, 1, 2).float()
-    return t.mul_(1.0 / 255.0).sub_(0.5)
-
-
-def correspondence_input(corr: np.ndarray, resolution: int, use_valid_mask: bool):
-    """(B, R, R, 3) maps -> (B, C, R, R) float: offsets divided by the image size, optional mask."""
-    import torch
-
-    t = torch.from_numpy(np.ascontiguousarray(corr)).float().permute(0, 3, 1, 2)
-    scale = torch.tensor([1.0 / resolution, 1.0 / resolution, 1.0]).view(1, 3, 1, 1)
-    t = t * scale
-    return t if use_valid_mask else t[:, :2].contiguous()
-
-
-def mirror(views: list, actions, flip, cfg):
-    """Left-right mirror augmentation of the samples where ``flip`` is set: the images (or the
-    correspondence map, with ``du`` negated) are flipped horizontally and action ``a`` becomes
-    ``6 - a`` - the mirrored world with the mirrored expert (the action set is symmetric)."""
-    import torch
-
-    f = torch.as_tensor(flip, dtype=torch.bool)
-    out = []
-    for v in views:
-        m = v.flip(3)
-        if cfg.name == "lvs":
-            m[:, 0] = -m[:, 0]
-        out.append(torch.where(f[:, None, None, None], m, v))
-    return out, torch.where(f, 6 - actions, actions)
-
-
-def mirror_average(model, x: list, cfg, out=None):
-    """Test-time mirror augmentation: the mean of ``model``'s outputs on its inputs ``x`` (``out``,
-    if already computed) and on their mirror images, read with actions reversed (a -> 6 - a)."""
-    import torch
-
-    n = x[0].shape[0]
-    xm, _ = mirror(x, torch.zeros(n, dtype=torch.long), np.ones(n, bool), cfg)
-    if out is None:
-        out = model(*x)
-    return 0.5 * (out + model(*xm).flip(1))
-
-
 def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
-    """The tensors ``cfg``'s model reads for frames ``idx`` (see ``ModelConfig.inputs``)."""
-    import torch
+    """The tensors ``cfg``'s model reads for frames ``idx`` (see ``train.inputs``)."""
+    from train.inputs import to_tensors
 
-    out = []
+    arrays = {}
     for name in cfg.inputs:
         if name == "correspondence":
-            out.append(correspondence_input(data.corr[idx], data.resolution, cfg.use_valid_mask))
+            arrays[name] = data.corr[idx]
         elif name == "rgb":
-            out.append(image_input(data.rgb[idx]))
+            arrays[name] = data.rgb[idx]
         elif name == "goal_rgb":
-            out.append(image_input(data.goal_rgb[data.goal_of[idx]]))
+            arrays[name] = data.goal_rgb[data.goal_of[idx]]
         elif name == "next_rgb":
-            out.append(image_input(data.rgb[idx + 1]))
+            arrays[name] = data.rgb[idx + 1]
         elif name == "prev_rgb":
-            prev = np.where(data.frame[idx] > 0, idx - 1, idx)
-            out.append(image_input(data.rgb[prev]))
-    if cfg.name == "locomotion":
-        return [torch.cat(out, 1)]
-    return out
-
-
-# ---------------------------------------------------------------------------- online (finetune) inputs
-#: what the replay buffer keeps per frame for each model: name -> (numpy dtype, channels)
-ONLINE_ARRAYS = {"corr": (np.float16, 3), "rgb": (np.uint8, 3), "goal_rgb": (np.uint8, 3)}
-
-
-def online_arrays(model_name: str) -> tuple[str, ...]:
-    """The per-frame arrays an online learner stores for ``model_name``. The goal image stands in for
-    ``next_rgb`` (inverse dynamics as a policy: "which action leads to I_g")."""
-    if model_name == "lvs":
-        return ("corr",)
-    if model_name in ("siamese", "inverse-dynamics"):
-        return ("rgb", "goal_rgb")
-    raise ValueError(f"model {model_name!r} has no online (single-frame) form; use lvs, siamese or inverse-dynamics")
-
-
-def observation_arrays(obs: dict, model_name: str, smooth: int = 0) -> dict:
-    """One env observation -> the arrays of :func:`online_arrays` (correspondence optionally smoothed)."""
-    out = {}
-    for k in online_arrays(model_name):
-        if k == "corr":
-            c = obs["correspondence"]
-            out[k] = (smooth_map(c, smooth) if smooth > 1 else c).astype(np.float16)
-        else:
-            out[k] = obs[k]
-    return out
-
-
-def array_views(arrays: dict, cfg) -> list:
-    """Batched arrays of :func:`online_arrays` -> the model's input tensors."""
-    if cfg.name == "lvs":
-        return [correspondence_input(arrays["corr"], cfg.resolution, cfg.use_valid_mask)]
-    return [image_input(arrays["rgb"]), image_input(arrays["goal_rgb"])]
+            arrays[name] = data.rgb[np.where(data.frame[idx] > 0, idx - 1, idx)]
+    return to_tensors(arrays, cfg)

@@ -20,67 +20,16 @@ that width into the action module (``head_dropout`` on it).
 
 from __future__ import annotations
 
-import json
 import math
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from torch import nn
 
-MODEL_NAMES = ("lvs", "inverse-dynamics", "siamese", "locomotion")
+from train.configs import MODEL_NAMES, NUM_ACTIONS, ModelConfig  # noqa: F401  (re-exported)
+
 MAP_SIZE = 16
-NUM_ACTIONS = 7
-
-
-@dataclass
-class ModelConfig:
-    name: str = "lvs"
-    resolution: int = 128
-    #: lvs only: add the correspondence valid mask as a third input channel
-    use_valid_mask: bool = True
-    #: lvs only: averaging-filter size applied to the correspondence map (0/1 = off)
-    smooth: int = 0
-    #: lvs only: append two pixel-coordinate channels to the encoder input (CoordConv)
-    coords: bool = False
-    #: width of a hidden ReLU layer in the action module (0 = the paper's single linear layer)
-    head_hidden: int = 0
-    #: dropout on the hidden layer of the action module (with ``head_hidden`` > 0)
-    head_dropout: float = 0.0
-    num_actions: int = NUM_ACTIONS
-
-    def __post_init__(self):
-        if self.name not in MODEL_NAMES:
-            raise ValueError(f"unknown model {self.name!r}; use one of {', '.join(MODEL_NAMES)}")
-        if self.resolution not in (64, 128, 256):
-            raise ValueError(f"unsupported resolution {self.resolution}; use 64, 128 or 256")
-
-    @property
-    def in_channels(self) -> int:
-        """Channels of one encoder input."""
-        if self.name == "lvs":
-            return (3 if self.use_valid_mask else 2) + (2 if self.coords else 0)
-        if self.name == "locomotion":
-            return 9
-        return 3
-
-    @property
-    def inputs(self) -> tuple[str, ...]:
-        """What the model reads, in order (see ``train.data``)."""
-        return {
-            "lvs": ("correspondence",),
-            "inverse-dynamics": ("rgb", "next_rgb"),
-            "siamese": ("rgb", "goal_rgb"),
-            "locomotion": ("prev_rgb", "rgb", "goal_rgb"),
-        }[self.name]
-
-    def to_json(self) -> str:
-        return json.dumps({"kind": "lvs-model", **asdict(self)}, indent=1)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ModelConfig":
-        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
 
 
 def _conv(cin, cout, k, stride=1):
@@ -157,30 +106,27 @@ def build_model(cfg: ModelConfig) -> ServoNet:
 
 
 def save_model(model: ServoNet, run_dir: Path, extra_config: dict | None = None) -> None:
-    """``model.safetensors`` + ``config.json`` (written atomically)."""
-    import os
+    """``model.safetensors`` + ``config.json`` (each written atomically); ``extra_config`` is the
+    run's own settings, with the model's config nested under ``"model"``."""
+    from train.rundir import write_json_atomic, write_tensors
 
-    from safetensors.torch import save_file
-
+    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    tmp = run_dir / "model.safetensors.tmp"
-    save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, str(tmp))
-    os.replace(tmp, run_dir / "model.safetensors")
-    cfg = json.loads(model.cfg.to_json())
-    if extra_config:
-        cfg = {**extra_config, "model": cfg}
-    else:
-        cfg = {"model": cfg}
-    tmpc = run_dir / "config.json.tmp"
-    tmpc.write_text(json.dumps(cfg, indent=1))
-    os.replace(tmpc, run_dir / "config.json")
+    write_tensors(model.state_dict(), run_dir / "model.safetensors")
+    write_json_atomic(run_dir / "config.json", {**(extra_config or {}), "model": model.cfg.to_dict()})
 
 
-def load_model(run_dir: Path, device: str = "cpu") -> ServoNet:
-    from safetensors.torch import load_file
+def load_model(run_dir: Path, device: str = "cpu", what: str = "run") -> ServoNet:
+    """The model of a run folder (``config.json`` + ``model.safetensors``), in eval mode. A folder
+    that is not a run, or a missing or corrupt weights file, is a UserError naming it."""
+    from lvs.errors import UserError
+    from train.configs import read_run_config
+    from train.rundir import read_tensors
 
-    cfg_all = json.loads((Path(run_dir) / "config.json").read_text())
-    cfg = ModelConfig.from_dict(cfg_all["model"])
-    model = build_model(cfg)
-    model.load_state_dict(load_file(str(Path(run_dir) / "model.safetensors"), device=device))
+    run_dir = Path(run_dir)
+    cfg_all = read_run_config(run_dir, what)
+    if "model" not in cfg_all:
+        raise UserError(f"{what} {run_dir} holds no model (its config.json has no model section); give an `lvs pretrain` run")
+    model = build_model(ModelConfig.from_dict(cfg_all["model"]))
+    model.load_state_dict(read_tensors(run_dir / "model.safetensors", device))
     return model.to(device).eval()

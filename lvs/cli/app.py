@@ -18,7 +18,11 @@ try:  # typer >= 0.20 vendors click
 except ImportError:  # pragma: no cover
     from click import exceptions as cx
 
-from lvs.errors import UserError
+from lvs.errors import Diverged, UserError
+from train.configs import FinetuneConfig as FT
+from train.configs import ModelConfig as M
+from train.configs import PretrainConfig as P
+from train.configs import doc
 
 app = typer.Typer(
     name="lvs",
@@ -139,83 +143,74 @@ def datagen(
 
 @app.command()
 def pretrain(
-    dataset: Annotated[Path, typer.Option(help="Training dataset (an `lvs datagen` output).")],
-    model: Annotated[str, typer.Option(help="lvs, inverse-dynamics, siamese or locomotion.")] = "lvs",
-    out: Annotated[Optional[Path], typer.Option(help="Run folder. Default: runs/pretrain-{model}.")] = None,
-    steps: Annotated[int, typer.Option(help="Optimizer steps (a rerun with more steps extends the run).")] = 1500,
-    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 128,
-    lr: Annotated[float, typer.Option(help="Adam learning rate (peak, with --lr-schedule cosine).")] = 1e-3,
-    lr_schedule: Annotated[str, typer.Option(help="cosine (decay to 0 over --steps) or constant.")] = "cosine",
-    val: Annotated[Optional[Path], typer.Option(help="Held-out dataset for validation accuracy (the test split).")] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-    seed: Annotated[int, typer.Option(help="Seed of initialisation and batch sampling.")] = 0,
-    smooth: Annotated[int, typer.Option(help="lvs: averaging filter size on the correspondence map (0 = off).")] = 0,
-    valid_mask: Annotated[bool, typer.Option(help="lvs: feed the correspondence valid mask as a third channel.")] = True,
-    augment: Annotated[bool, typer.Option(help="Left-right mirror augmentation (image flipped, action a -> 6 - a).")] = True,
-    eval_every: Annotated[int, typer.Option(help="Steps between validation passes.")] = 250,
-    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 250,
-    coords: Annotated[bool, typer.Option(help="lvs: append two pixel-coordinate channels to the map (beyond the paper).")] = False,
-    head_hidden: Annotated[int, typer.Option(help="Hidden ReLU layer of this width in the action module (0 = the paper's single linear layer).")] = 0,
-    head_dropout: Annotated[float, typer.Option(help="Dropout on that hidden layer (needs --head-hidden).")] = 0.0,
+    dataset: Annotated[Path, typer.Option(help=doc(P, "dataset"))],
+    model: Annotated[str, typer.Option(help=doc(M, "name"))] = M.name,
+    out: Annotated[Optional[Path], typer.Option(help="Run folder (rerun the same command to resume). Default: runs/pretrain-{model}.")] = None,
+    steps: Annotated[int, typer.Option(help=doc(P, "steps"))] = P.steps,
+    batch_size: Annotated[int, typer.Option(help=doc(P, "batch_size"))] = P.batch_size,
+    lr: Annotated[float, typer.Option(help=doc(P, "lr"))] = P.lr,
+    lr_schedule: Annotated[str, typer.Option(help=doc(P, "lr_schedule"))] = P.lr_schedule,
+    val: Annotated[Optional[Path], typer.Option(help=doc(P, "val"))] = None,
+    device: Annotated[str, typer.Option(help=doc(P, "device"))] = P.device,
+    seed: Annotated[int, typer.Option(help=doc(P, "seed"))] = P.seed,
+    smooth: Annotated[int, typer.Option(help=doc(M, "smooth"))] = M.smooth,
+    valid_mask: Annotated[bool, typer.Option(help=doc(M, "use_valid_mask"))] = M.use_valid_mask,
+    augment: Annotated[bool, typer.Option(help=doc(P, "augment"))] = P.augment,
+    eval_every: Annotated[int, typer.Option(help=doc(P, "eval_every"))] = P.eval_every,
+    checkpoint_every: Annotated[int, typer.Option(help=doc(P, "checkpoint_every"))] = P.checkpoint_every,
+    coords: Annotated[bool, typer.Option(help=doc(M, "coords"))] = M.coords,
+    head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
+    head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB. Rerun the same command to resume after an interruption."""
-    from train.pretrain import Diverged, PretrainConfig, run
+    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, head_hidden=head_hidden, head_dropout=head_dropout)
+    cfg = P(dataset=dataset, model=mcfg, out=out or Path("runs") / f"pretrain-{model}", steps=steps, batch_size=batch_size,
+            lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
+            checkpoint_every=checkpoint_every)
+    from train.pretrain import run
 
-    cfg = PretrainConfig(
-        dataset=dataset, model=model, out=out or Path("runs") / f"pretrain-{model}", steps=steps,
-        batch_size=batch_size, lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, smooth=smooth,
-        use_valid_mask=valid_mask, augment=augment, eval_every=eval_every, checkpoint_every=checkpoint_every,
-        coords=coords, head_hidden=head_hidden, head_dropout=head_dropout,
-    )
-    try:
-        typer.echo(str(run(cfg)))
-    except Diverged as e:
-        print(f"lvs: stopped: {e}", file=sys.stderr)
-        raise typer.Exit(3) from None
+    typer.echo(str(run(cfg)))
 
 
 @app.command()
 def finetune(
-    out: Annotated[Path, typer.Option(help="Run folder (rerun the same command to resume after an interruption).")],
-    init: Annotated[Optional[Path], typer.Option(help="Start from this lvs pretrain (or finetune) run.")] = None,
-    model: Annotated[Optional[str], typer.Option(help="Start from scratch with this model (lvs, siamese, inverse-dynamics) instead of --init.")] = None,
-    steps: Annotated[int, typer.Option(help="DQN updates (one per environment step after --learning-starts); a rerun with more extends the run.")] = 10000,
-    val: Annotated[Optional[Path], typer.Option(help="Test-split dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/.")] = None,
-    reward: Annotated[str, typer.Option(help="dist-minimize (the paper's) or progress (Sadeghi's).")] = "dist-minimize",
-    distance: Annotated[str, typer.Option(help="Distance the reward uses: polar (d_polar) or pose (LaValle).")] = "polar",
-    success_bonus: Annotated[float, typer.Option(help="Reward added on success (the authors' code used 50; off by default).")] = 0.0,
-    resolution: Annotated[Optional[int], typer.Option(help="Image size from scratch (64, 128, 256); with --init it must match the run.")] = None,
-    batch_size: Annotated[int, typer.Option(help="Minibatch size.")] = 128,
-    lr: Annotated[float, typer.Option(help="RMSprop learning rate.")] = 1e-5,
-    gamma: Annotated[float, typer.Option(help="Discount factor.")] = 0.97,
-    buffer_size: Annotated[int, typer.Option(help="Replay buffer capacity in frames (about 100 kB each at 128x128).")] = 50000,
-    learning_starts: Annotated[int, typer.Option(help="Environment steps collected before the first update (and after a resume).")] = 1000,
-    target_update: Annotated[int, typer.Option(help="Episodes between hard target-network copies (the authors: 10 goal images).")] = 10,
-    tau: Annotated[float, typer.Option(help="Polyak factor per update; 1 = hard copies every --target-update episodes.")] = 1.0,
-    double: Annotated[bool, typer.Option(help="Double DQN targets (online net picks a', target net scores it).")] = True,
-    eps_start: Annotated[Optional[float], typer.Option(help="Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init.")] = None,
-    eps_end: Annotated[float, typer.Option(help="Final epsilon.")] = 0.05,
-    eps_decay: Annotated[float, typer.Option(help="Epsilon time constant in environment steps: eps_end + (eps_start - eps_end) exp(-t / eps_decay).")] = 10000.0,
-    freeze_encoder: Annotated[bool, typer.Option("--freeze-encoder", help="Train only the action head (the inverse-dynamics baseline).")] = False,
-    calibrate_head: Annotated[bool, typer.Option(help="With --init: rescale the pretrained logits to the returns' scale before the first update (argmax kept).")] = True,
-    dueling: Annotated[bool, typer.Option(help="Dueling Q = V(s) + A(s, a) - mean A: a new state-value stream beside the (pretrained) action head.")] = True,
-    smooth: Annotated[Optional[int], typer.Option(help="Averaging filter on the correspondence map. Default: the init run's (0 from scratch).")] = None,
-    eval_every: Annotated[int, typer.Option(help="Updates between test evaluations.")] = 1000,
-    eval_episodes: Annotated[Optional[int], typer.Option(help="Evaluate on only the first N --val episodes.")] = None,
-    checkpoint_every: Annotated[int, typer.Option(help="Updates between checkpoints.")] = 1000,
-    scene: Annotated[Optional[list[str]], typer.Option(help="Training scene id (repeatable). Default: the train split's scenes.")] = None,
-    workers: Annotated[int, typer.Option(help="Env worker processes, each stepping its own episode while the learner updates; 0 runs the env in the learner's process.")] = 2,
-    amp: Annotated[bool, typer.Option(help="bfloat16 autocast of the encoder on the CPU (head and loss stay float32).")] = True,
-    compile: Annotated[bool, typer.Option(help="torch.compile the encoder for the minibatch passes (about a minute to compile, then ~1.4x faster updates).")] = True,
-    threads: Annotated[Optional[int], typer.Option(help="Torch CPU threads of the learner (default: torch's choice).")] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
-    seed: Annotated[int, typer.Option(help="Seed of initialisation, exploration, episodes and minibatches.")] = 0,
+    out: Annotated[Path, typer.Option(help=doc(FT, "out"))],
+    init: Annotated[Optional[Path], typer.Option(help=doc(FT, "init"))] = None,
+    model: Annotated[Optional[str], typer.Option(help=doc(FT, "model"))] = None,
+    steps: Annotated[int, typer.Option(help=doc(FT, "steps"))] = FT.steps,
+    val: Annotated[Optional[Path], typer.Option(help=doc(FT, "val"))] = None,
+    reward: Annotated[str, typer.Option(help=doc(FT, "reward"))] = FT.reward,
+    distance: Annotated[str, typer.Option(help=doc(FT, "distance"))] = FT.distance,
+    success_bonus: Annotated[float, typer.Option(help=doc(FT, "success_bonus"))] = FT.success_bonus,
+    resolution: Annotated[Optional[int], typer.Option(help=doc(FT, "resolution"))] = None,
+    batch_size: Annotated[int, typer.Option(help=doc(FT, "batch_size"))] = FT.batch_size,
+    lr: Annotated[float, typer.Option(help=doc(FT, "lr"))] = FT.lr,
+    gamma: Annotated[float, typer.Option(help=doc(FT, "gamma"))] = FT.gamma,
+    buffer_size: Annotated[int, typer.Option(help=doc(FT, "buffer_size"))] = FT.buffer_size,
+    learning_starts: Annotated[int, typer.Option(help=doc(FT, "learning_starts"))] = FT.learning_starts,
+    target_update: Annotated[int, typer.Option(help=doc(FT, "target_update"))] = FT.target_update,
+    tau: Annotated[float, typer.Option(help=doc(FT, "tau"))] = FT.tau,
+    double: Annotated[bool, typer.Option(help=doc(FT, "double"))] = FT.double,
+    eps_start: Annotated[Optional[float], typer.Option(help=doc(FT, "eps_start"))] = None,
+    eps_end: Annotated[float, typer.Option(help=doc(FT, "eps_end"))] = FT.eps_end,
+    eps_decay: Annotated[float, typer.Option(help=doc(FT, "eps_decay"))] = FT.eps_decay,
+    freeze_encoder: Annotated[bool, typer.Option("--freeze-encoder", help=doc(FT, "freeze_encoder"))] = FT.freeze_encoder,
+    calibrate_head: Annotated[bool, typer.Option(help=doc(FT, "calibrate_head"))] = FT.calibrate_head,
+    dueling: Annotated[bool, typer.Option(help=doc(FT, "dueling"))] = FT.dueling,
+    smooth: Annotated[Optional[int], typer.Option(help=doc(FT, "smooth"))] = None,
+    eval_every: Annotated[int, typer.Option(help=doc(FT, "eval_every"))] = FT.eval_every,
+    eval_episodes: Annotated[Optional[int], typer.Option(help=doc(FT, "eval_episodes"))] = None,
+    checkpoint_every: Annotated[int, typer.Option(help=doc(FT, "checkpoint_every"))] = FT.checkpoint_every,
+    scene: Annotated[Optional[list[str]], typer.Option(help=doc(FT, "scenes"))] = None,
+    workers: Annotated[int, typer.Option(help=doc(FT, "workers"))] = FT.workers,
+    amp: Annotated[bool, typer.Option(help=doc(FT, "amp"))] = FT.amp,
+    compile: Annotated[bool, typer.Option(help=doc(FT, "compile"))] = FT.compile,
+    threads: Annotated[Optional[int], typer.Option(help=doc(FT, "threads"))] = None,
+    device: Annotated[str, typer.Option(help=doc(FT, "device"))] = FT.device,
+    seed: Annotated[int, typer.Option(help=doc(FT, "seed"))] = FT.seed,
 ) -> None:
-    """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best test success), metrics.jsonl, TensorBoard and learning_curve.png."""
-    from train.finetune import FinetuneConfig, run
-    from train.pretrain import Diverged
-
-    cfg = FinetuneConfig(
+    """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best --val success), metrics.jsonl, TensorBoard and learning_curve.png."""
+    cfg = FT(
         out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
@@ -223,11 +218,9 @@ def finetune(
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
         workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )
-    try:
-        typer.echo(str(run(cfg)))
-    except Diverged as e:
-        print(f"lvs: stopped: {e}", file=sys.stderr)
-        raise typer.Exit(3) from None
+    from train.finetune import run
+
+    typer.echo(str(run(cfg)))
 
 
 _IBVS_FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")  # mirrors eval.ibvs (kept light: no cv2 import)
@@ -264,53 +257,30 @@ def evaluate(
     typer.echo((out / "results.md").read_text(), nl=False)
 
 
-@app.command()
-def demo(
-    out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
-    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
+report_app = typer.Typer(help="Summaries of run folders: held-out accuracy of pretrain runs, the learning curves of finetune runs.",
+                         no_args_is_help=True)
+app.add_typer(report_app, name="report")
+
+
+@report_app.command(name="pretrain")
+def report_pretrain(
+    runs: Annotated[list[Path], typer.Argument(help="lvs pretrain (or finetune) run folders.")],
+    dataset: Annotated[Path, typer.Option(help="Held-out dataset to score them on (an `lvs datagen` output).")],
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train and test datasets, a pretrained lvs policy, its DQN finetune, and an evaluation against the oracle and IBVS on the held-out episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
-    from lvs.preview import preview as run_preview
-    from lvs.scenes import FAMILIES, scene_id
+    """Held-out action accuracy of pretrain runs (JSON): plain and mirror-TTA, within one action, and on clear decisions vs. near-ties of the oracle."""
+    from eval.report import pretrain_report_json
 
-    from datagen.generate import DatagenConfig, run as run_datagen
-    from eval.runner import EvalConfig, markdown_table, run as run_eval
-    from train.finetune import FinetuneConfig, run as run_finetune
-    from train.pretrain import PretrainConfig, run as run_pretrain
+    typer.echo(pretrain_report_json(dataset, list(runs)), nl=False)
 
-    typer.echo("[demo] scene previews")
-    for path in run_preview([scene_id(f, 0) for f in FAMILIES], out / "preview"):
-        typer.echo(f"  {path}")
-    sets = {}
-    for split, n in (("train", 60), ("test", 24)):
-        typer.echo(f"[demo] datagen {split}: {n} episodes at 128x128")
-        ds = sets[split] = out / f"{split}-128"
-        if (ds / "meta" / "lvs.json").exists():
-            typer.echo(f"  {ds} (already there)")
-            continue
-        run_datagen(DatagenConfig(out=ds, split=split, episodes=n, seed=0, workers=2, shard_size=10))
-        typer.echo(f"  {ds} (card: {ds / 'README.md'})")
-    run_dir = out / "pretrain-lvs"
-    typer.echo("[demo] pretrain lvs (perception module on the correspondence map), 400 steps")
-    run_pretrain(PretrainConfig(dataset=sets["train"], val=sets["test"], model="lvs", out=run_dir, steps=400,
-                                eval_every=100, checkpoint_every=100))
-    val = [json.loads(l) for l in (run_dir / "metrics.jsonl").read_text().splitlines() if "val_accuracy" in l]
-    typer.echo(f"  held-out action accuracy {val[-1]['val_accuracy']:.1%}")
-    ft_dir = out / "finetune-lvs"
-    typer.echo(f"[demo] finetune lvs online with DQN from the pretrained run, {demo_finetune_steps} updates")
-    run_finetune(FinetuneConfig(out=ft_dir, init=run_dir, steps=demo_finetune_steps, val=sets["test"],
-                                eval_every=max(demo_finetune_steps // 3, 1), checkpoint_every=max(demo_finetune_steps // 3, 1),
-                                learning_starts=500, buffer_size=10000))
-    evs = [json.loads(l) for l in (ft_dir / "metrics.jsonl").read_text().splitlines() if "eval_success_rate" in l]
-    typer.echo(f"  test success {evs[0]['eval_success_rate']:.1%} before, {evs[-1]['eval_success_rate']:.1%} after "
-               f"(learning curve: {ft_dir / 'learning_curve.png'})")
-    typer.echo("[demo] eval on the held-out test episodes")
-    res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
-                              methods=["oracle", "ibvs", "ibvs-gt4-nodepth", str(run_dir), f"{run_dir}@smooth5", f"{run_dir}@dis",
-                                       str(ft_dir), f"{ft_dir}@smooth5"],
-                              overwrite=True, video=2))
-    typer.echo(markdown_table(res), nl=False)
-    typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
+
+@report_app.command(name="finetune")
+def report_finetune(
+    runs: Annotated[list[Path], typer.Argument(help="lvs finetune run folders.")],
+) -> None:
+    """A markdown table of finetune runs: success before, at the best evaluation and at the end, ms per update, and every evaluation."""
+    from eval.report import finetune_report
+
+    typer.echo(finetune_report(list(runs)), nl=False)
 
 
 def _user(fn, *args, **kwargs):
@@ -335,6 +305,9 @@ def main(argv: list[str] | None = None) -> None:
     except UserError as e:
         print(f"lvs: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except Diverged as e:
+        print(f"lvs: stopped: {e}", file=sys.stderr)
+        sys.exit(3)
     except cx.NoArgsIsHelpError:
         sys.exit(0)
     except cx.UsageError as e:
@@ -347,6 +320,10 @@ def main(argv: list[str] | None = None) -> None:
     except typer.Exit as e:
         sys.exit(e.exit_code)
 
+
+from lvs.cli.demo import demo  # noqa: E402  (in a module of its own)
+
+app.command()(demo)
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,181 @@
+"""Correspondence sources at test time: the ground-truth map as the paper corrupts it (smoothing,
+offset noise, coverage), or a map estimated from the two RGB images alone - OpenCV's DIS optical
+flow, or sparse keypoint matches (SIFT / ORB / AKAZE, ratio test, epipolar RANSAC) densified. The
+keypoint matcher is also IBVS's feature source. OpenCV and numpy only."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from lvs.correspondence import add_offset_noise, drop_coverage, smooth
+from lvs.errors import UserError
+
+KEYPOINTS = ("sift", "orb", "akaze")
+_NONE = (np.zeros((0, 2)), np.zeros((0, 2)))
+
+
+class KeypointMatcher:
+    """Keypoints of the current and the goal image matched with the ratio test (0.8) and verified by
+    an epipolar RANSAC (the scene is not planar). The goal's keypoints are detected once per goal."""
+
+    def __init__(self, kind: str):
+        if kind == "sift":
+            self.detector, self.norm = cv2.SIFT_create(), cv2.NORM_L2
+        elif kind == "orb":
+            self.detector, self.norm = cv2.ORB_create(nfeatures=500, fastThreshold=5, edgeThreshold=8, patchSize=15), cv2.NORM_HAMMING
+        elif kind == "akaze":
+            self.detector, self.norm = cv2.AKAZE_create(threshold=1e-4), cv2.NORM_HAMMING
+        else:
+            raise ValueError(f"unknown keypoints {kind!r}; use one of {', '.join(KEYPOINTS)}")
+        self._goal_kp = None
+
+    def reset_goal(self) -> None:
+        """Forget the goal image's keypoints (a new goal)."""
+        self._goal_kp = None
+
+    def match(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Current and goal pixel positions ``(N, 2)`` of the verified matches."""
+        n = rgb.shape[0]
+        if self._goal_kp is None:
+            self._goal_kp = self.detector.detectAndCompute(cv2.cvtColor(goal_rgb, cv2.COLOR_RGB2GRAY), None)
+        kp0, d0 = self.detector.detectAndCompute(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), None)
+        kp1, d1 = self._goal_kp
+        if d0 is None or d1 is None or len(kp0) < 4 or len(kp1) < 4:
+            return _NONE
+        pairs = cv2.BFMatcher(self.norm).knnMatch(d0, d1, k=2)
+        good = [m for m in (p for p in pairs if len(p) == 2) if m[0].distance < 0.8 * m[1].distance]
+        if len(good) < 8:
+            return _NONE
+        cur = np.array([kp0[m[0].queryIdx].pt for m in good])
+        goal = np.array([kp1[m[0].trainIdx].pt for m in good])
+        _, mask = cv2.findFundamentalMat(cur, goal, cv2.FM_RANSAC, 1.0 * n / 128, 0.99)
+        if mask is None:
+            return _NONE
+        inl = mask.ravel().astype(bool)
+        return cur[inl], goal[inl]
+
+
+_DIS = None
+
+
+def dis_correspondence(rgb: np.ndarray, goal_rgb: np.ndarray, max_fb_px: float = 1.0) -> np.ndarray:
+    """Dense correspondence current -> goal from DIS optical flow, kept where the backward flow
+    returns within ``max_fb_px`` (forward-backward consistency) and the target is inside the image."""
+    global _DIS
+    if _DIS is None:
+        _DIS = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    a = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    b = cv2.cvtColor(goal_rgb, cv2.COLOR_RGB2GRAY)
+    fwd = _DIS.calc(a, b, None)
+    bwd = _DIS.calc(b, a, None)
+    h, w = a.shape
+    u = np.arange(w, dtype=np.float32)[None, :] + fwd[..., 0]
+    v = np.arange(h, dtype=np.float32)[:, None] + fwd[..., 1]
+    back = cv2.remap(bwd, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e4, 1e4))
+    fb = np.hypot(fwd[..., 0] + back[..., 0], fwd[..., 1] + back[..., 1])
+    valid = (fb < max_fb_px) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    out = np.zeros((h, w, 3), np.float32)
+    out[..., 0] = np.where(valid, fwd[..., 0], 0)
+    out[..., 1] = np.where(valid, fwd[..., 1], 0)
+    out[..., 2] = valid
+    return out
+
+
+def densify_matches(cur: np.ndarray, goal: np.ndarray, shape: tuple[int, int], radius_frac: float = 1 / 8) -> np.ndarray:
+    """A dense correspondence map from sparse matches (``cur`` -> ``goal`` pixel positions): every
+    pixel takes the offset of its nearest match (OpenCV's labelled distance transform), valid within
+    ``radius_frac`` of the image width of that match."""
+    h, w = shape
+    out = np.zeros((h, w, 3), np.float32)
+    if len(cur) == 0:
+        return out
+    ui = np.clip(np.round(cur[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.round(cur[:, 1]).astype(int), 0, h - 1)
+    seeds = np.full((h, w), 255, np.uint8)
+    seeds[vi, ui] = 0
+    dist, labels = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(labels.max()) + 1, np.int64)
+    lut[labels[vi, ui]] = np.arange(len(cur))  # label of each seed pixel -> its match
+    m = lut[labels]
+    off = (goal - cur).astype(np.float32)
+    valid = dist <= radius_frac * w
+    out[..., 0] = np.where(valid, off[m, 0], 0)
+    out[..., 1] = np.where(valid, off[m, 1], 0)
+    out[..., 2] = valid
+    return out
+
+
+@dataclass
+class CorrespondenceSource:
+    """Where a policy's correspondence map comes from, written ``RUN@opt@opt`` in ``lvs eval``."""
+
+    smooth: int = 0  # averaging filter size (0 = off)
+    sigma: float = 0.0  # Gaussian offset noise, px
+    coverage: float = 1.0  # probability that a correspondence is kept
+    estimate: str = "gt"  # gt | dis | sift
+    mirror: bool = False  # test-time augmentation: average the outputs on the input and its mirror image
+
+    def __post_init__(self):
+        self._sift: KeypointMatcher | None = None
+
+    def reset(self) -> None:
+        """A new episode (a new goal image)."""
+        if self._sift is not None:
+            self._sift.reset_goal()
+
+    @classmethod
+    def parse(cls, opts: list[str]) -> "CorrespondenceSource":
+        """``["smooth5", "sigma8", "coverage0.6", "dis"]`` -> a source."""
+        src = cls()
+        for o in opts:
+            try:
+                if o.startswith("smooth"):
+                    src.smooth = int(o[6:] or 5)
+                elif o.startswith("sigma"):
+                    src.sigma = float(o[5:])
+                elif o.startswith("coverage"):
+                    src.coverage = float(o[8:])
+                elif o in ("dis", "sift", "gt"):
+                    src.estimate = o
+                elif o == "mirror":
+                    src.mirror = True
+                else:
+                    raise ValueError(o)
+            except ValueError:
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift or @mirror") from None
+        return src
+
+    @property
+    def tag(self) -> str:
+        parts = [] if self.estimate == "gt" else [self.estimate]
+        if self.sigma:
+            parts.append(f"sigma{self.sigma:g}")
+        if self.coverage < 1:
+            parts.append(f"coverage{self.coverage:g}")
+        if self.smooth:
+            parts.append(f"smooth{self.smooth}")
+        if self.mirror:
+            parts.append("mirror")
+        return "@".join(parts)
+
+    def apply(self, obs: dict, rng: np.random.Generator | None) -> np.ndarray:
+        """The map the policy sees for observation ``obs`` (``rng`` drives the corruptions)."""
+        if self.estimate == "dis":
+            cmap = dis_correspondence(obs["rgb"], obs["goal_rgb"])
+        elif self.estimate == "sift":
+            if self._sift is None:
+                self._sift = KeypointMatcher("sift")
+            cur, goal = self._sift.match(obs["rgb"], obs["goal_rgb"])
+            cmap = densify_matches(cur, goal, obs["rgb"].shape[:2])
+        else:
+            cmap = obs["correspondence"]
+        if self.sigma:
+            cmap = add_offset_noise(cmap, self.sigma, rng)
+        if self.coverage < 1:
+            cmap = drop_coverage(cmap, self.coverage, rng)
+        if self.smooth > 1:
+            cmap = smooth(cmap, self.smooth)
+        return cmap

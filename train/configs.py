@@ -1,0 +1,341 @@
+"""The settings of every training job, as plain dataclasses: one line of documentation per field
+(which is also the field's ``--help`` in the CLI), every check in ``__post_init__`` (a bad value is a
+``UserError`` naming the option), and the CLI's defaults read from here, so each is written once.
+
+No torch import: the CLI builds and checks a config before any heavy module loads.
+"""
+
+from __future__ import annotations
+
+import ast
+import inspect
+import json
+from dataclasses import asdict, dataclass, field
+from functools import cache
+from pathlib import Path
+
+from lvs.errors import UserError
+
+MODEL_NAMES = ("lvs", "inverse-dynamics", "siamese", "locomotion")
+#: models with a single-frame form, usable as a Q-function online
+ONLINE_MODELS = ("lvs", "siamese", "inverse-dynamics")
+NUM_ACTIONS = 7
+PRETRAIN_KIND = "lvs-pretrain"
+FINETUNE_KIND = "lvs-finetune"
+
+
+@cache
+def _field_docs(cls) -> dict[str, str]:
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    docs = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
+            docs[a.target.id] = " ".join(str(b.value.value).split())
+    return docs
+
+
+def doc(cls, name: str) -> str:
+    """The one-line documentation of field ``name`` of config class ``cls`` (the CLI's help)."""
+    return _field_docs(cls)[name]
+
+
+def _positive(cfg, *names: str) -> None:
+    for name in names:
+        if getattr(cfg, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
+
+
+@dataclass
+class ModelConfig:
+    name: str = "lvs"
+    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese or locomotion."""
+    resolution: int = 128
+    """Input image size in pixels (64, 128 or 256); set from the training dataset."""
+    use_valid_mask: bool = True
+    """lvs: feed the correspondence valid mask as a third input channel."""
+    smooth: int = 0
+    """lvs: averaging-filter size applied to the correspondence map (0 = off)."""
+    coords: bool = False
+    """lvs: append two pixel-coordinate channels to the map (CoordConv; beyond the paper)."""
+    head_hidden: int = 0
+    """Hidden ReLU layer of this width in the action module (0 = the paper's single linear layer)."""
+    head_dropout: float = 0.0
+    """Dropout on that hidden layer (needs --head-hidden)."""
+    num_actions: int = NUM_ACTIONS
+    """Outputs of the action module."""
+
+    def __post_init__(self):
+        if self.name not in MODEL_NAMES:
+            raise UserError(f"unknown --model {self.name!r}; use one of {', '.join(MODEL_NAMES)}")
+        if self.resolution not in (64, 128, 256):
+            raise UserError(f"unsupported resolution {self.resolution}; use 64, 128 or 256")
+        if self.head_hidden < 0:
+            raise UserError(f"--head-hidden must be 0 (off) or positive, got {self.head_hidden}")
+        if not 0.0 <= self.head_dropout < 1.0:
+            raise UserError(f"--head-dropout must be in [0, 1), got {self.head_dropout}")
+        if self.head_dropout and not self.head_hidden:
+            raise UserError("--head-dropout needs a hidden layer: add --head-hidden N")
+        if self.coords and self.name != "lvs":
+            raise UserError("--coords applies to --model lvs only")
+        if self.smooth < 0:
+            raise UserError(f"--smooth must be 0 (off) or a filter size, got {self.smooth}")
+
+    @property
+    def in_channels(self) -> int:
+        """Channels of one encoder input."""
+        if self.name == "lvs":
+            return (3 if self.use_valid_mask else 2) + (2 if self.coords else 0)
+        if self.name == "locomotion":
+            return 9
+        return 3
+
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """What the model reads, in order (see ``train.inputs``)."""
+        return {
+            "lvs": ("correspondence",),
+            "inverse-dynamics": ("rgb", "next_rgb"),
+            "siamese": ("rgb", "goal_rgb"),
+            "locomotion": ("prev_rgb", "rgb", "goal_rgb"),
+        }[self.name]
+
+    def to_dict(self) -> dict:
+        return {"kind": "lvs-model", **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+def read_run_config(run: Path, what: str) -> dict:
+    """``config.json`` of a run folder, or a UserError naming ``what`` (the option) and the folder."""
+    run = Path(run)
+    if not run.exists():
+        raise UserError(f"{what} {run} does not exist; give an `lvs pretrain` (or `lvs finetune`) run directory")
+    try:
+        return json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
+        raise UserError(f"{what} {run} is not a run directory (no readable config.json); give an `lvs pretrain` run") from None
+
+
+def _identity(cfg, drop: tuple[str, ...]) -> dict:
+    d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+    for k in drop:  # what a resumed run may change: its length, folder, device, evaluation
+        d.pop(k)
+    return d
+
+
+@dataclass
+class PretrainConfig:
+    dataset: Path
+    """Training dataset (an `lvs datagen` output)."""
+    out: Path = Path("runs/pretrain-lvs")
+    """Run folder (rerun the same command to resume after an interruption)."""
+    model: ModelConfig | str = field(default_factory=ModelConfig)
+    """The network (its resolution is the dataset's); a name stands for that model's defaults."""
+    steps: int = 1500
+    """Optimizer steps (a rerun with more steps extends the run)."""
+    batch_size: int = 128
+    """Batch size."""
+    lr: float = 1e-3
+    """Adam learning rate (peak, with --lr-schedule cosine)."""
+    lr_schedule: str = "cosine"
+    """cosine (decay to 0 over --steps) or constant."""
+    val: Path | None = None
+    """Held-out dataset for validation accuracy."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    seed: int = 0
+    """Seed of initialisation and batch sampling."""
+    eval_every: int = 250
+    """Steps between validation passes."""
+    checkpoint_every: int = 250
+    """Steps between checkpoints."""
+    augment: bool = True
+    """Left-right mirror augmentation (image flipped, action a -> 6 - a)."""
+    val_frames: int = 4096
+    """Validation frames (a fixed random subset of --val)."""
+
+    def __post_init__(self):
+        from lvs.dataset import dataset_meta
+
+        self.dataset, self.out = Path(self.dataset), Path(self.out)
+        self.val = Path(self.val) if self.val else None
+        _positive(self, "steps", "batch_size", "eval_every", "checkpoint_every", "val_frames")
+        if not self.lr > 0:
+            raise UserError(f"--lr must be positive, got {self.lr}")
+        if self.lr_schedule not in ("cosine", "constant"):
+            raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
+        _check_device(self.device)
+        res = int(dataset_meta(self.dataset)["resolution"])
+        if self.val is not None and (vres := int(dataset_meta(self.val)["resolution"])) != res:
+            raise UserError(f"--val {self.val} is {vres}x{vres} but --dataset is {res}x{res}; use datasets of one resolution")
+        m = ModelConfig(name=self.model) if isinstance(self.model, str) else self.model
+        self.model = ModelConfig.from_dict({**asdict(m), "resolution": res})
+
+    def identity(self) -> dict:
+        return _identity(self, ("steps", "out", "device"))
+
+
+@dataclass
+class FinetuneConfig:
+    out: Path
+    """Run folder (rerun the same command to resume after an interruption)."""
+    init: Path | None = None
+    """Start from this lvs pretrain (or finetune) run."""
+    model: str | None = None
+    """Start from scratch with this model (lvs, siamese, inverse-dynamics) instead of --init."""
+    steps: int = 10000
+    """DQN updates (one per environment step after --learning-starts); a rerun with more extends the run."""
+    resolution: int | None = None
+    """Image size from scratch (64, 128, 256); with --init it must match the run."""
+    reward: str = "dist-minimize"
+    """dist-minimize (the paper's) or progress (Sadeghi's)."""
+    distance: str = "polar"
+    """Distance the reward uses: polar (d_polar) or pose (LaValle)."""
+    success_bonus: float = 0.0
+    """Reward added on success (the authors' code used 50; off by default)."""
+    batch_size: int = 128
+    """Minibatch size."""
+    lr: float = 1e-5
+    """RMSprop learning rate."""
+    gamma: float = 0.97
+    """Discount factor."""
+    buffer_size: int = 50000
+    """Replay buffer capacity in frames (about 100 kB each at 128x128)."""
+    learning_starts: int = 1000
+    """Environment steps collected before the first update (and after a resume)."""
+    train_freq: int = 1
+    """Environment steps per DQN update."""
+    target_update: int = 10
+    """Episodes between hard target-network copies (the authors: 10 goal images)."""
+    tau: float = 1.0
+    """Polyak factor per update; 1 = hard copies every --target-update episodes."""
+    double: bool = True
+    """Double DQN targets (online net picks a', target net scores it)."""
+    grad_clip: float = 1.0
+    """Gradients clamped to +- this value (the authors)."""
+    eps_start: float | None = None
+    """Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init."""
+    eps_end: float = 0.05
+    """Final epsilon."""
+    eps_decay: float = 10000.0
+    """Epsilon time constant in environment steps: eps_end + (eps_start - eps_end) exp(-t / eps_decay)."""
+    freeze_encoder: bool = False
+    """Train only the action head (the inverse-dynamics baseline)."""
+    calibrate_head: bool = True
+    """With --init: rescale the pretrained logits to the returns' scale before the first update (argmax kept)."""
+    dueling: bool = True
+    """Dueling Q = V(s) + A(s, a) - mean A: a new state-value stream beside the (pretrained) action head."""
+    smooth: int | None = None
+    """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
+    val: Path | None = None
+    """Dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/."""
+    eval_every: int = 1000
+    """Updates between evaluations on --val."""
+    eval_episodes: int | None = None
+    """Evaluate on only the first N --val episodes."""
+    checkpoint_every: int = 1000
+    """Updates between checkpoints."""
+    max_steps: int = 50
+    """Step limit of the training episodes (evaluation uses the --val dataset's own)."""
+    scenes: list[str] = field(default_factory=list)
+    """Training scene id (repeatable). Default: the train split's scenes."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    seed: int = 0
+    """Seed of initialisation, exploration, episodes and minibatches."""
+    workers: int = 2
+    """Env worker processes, each stepping its own episode while the learner updates; 0 runs the env in the learner's process."""
+    amp: bool = True
+    """bfloat16 autocast of the encoder on the CPU (head and loss stay float32)."""
+    compile: bool = True
+    """torch.compile the encoder for the minibatch passes (about a minute to compile, then ~1.4x faster updates)."""
+    channels_last: bool = True
+    """Channels-last memory format of the encoder's tensors."""
+    threads: int | None = None
+    """Torch CPU threads of the learner (default: torch's choice)."""
+
+    def __post_init__(self):
+        from lvs.camera import check_resolution
+        from lvs.geometry import DISTANCES, REWARDS
+
+        self.out = Path(self.out)
+        self.init = Path(self.init) if self.init else None
+        self.val = Path(self.val) if self.val else None
+        if self.init is None and self.model is None:
+            raise UserError("give --init RUN (an lvs pretrain run) or --model lvs to start from scratch")
+        if self.init is not None and self.model is not None:
+            raise UserError("give either --init RUN or --model NAME, not both (the init run fixes the model)")
+        if self.model is not None and self.model not in ONLINE_MODELS:
+            raise UserError(f"--model {self.model!r} cannot be finetuned; use {', '.join(ONLINE_MODELS)}")
+        if self.reward not in REWARDS:
+            raise UserError(f"unknown --reward {self.reward!r}; use one of {', '.join(REWARDS)}")
+        if self.distance not in DISTANCES:
+            raise UserError(f"unknown --distance {self.distance!r}; use one of {', '.join(DISTANCES)}")
+        _positive(self, "steps", "batch_size", "buffer_size", "train_freq", "target_update", "eval_every",
+                  "checkpoint_every", "max_steps")
+        if self.learning_starts < self.batch_size:
+            raise UserError(f"--learning-starts ({self.learning_starts}) must be at least --batch-size ({self.batch_size})")
+        if self.buffer_size < self.learning_starts:
+            raise UserError(f"--buffer-size ({self.buffer_size}) must hold --learning-starts ({self.learning_starts}) transitions")
+        if not (self.lr > 0 and 0 < self.gamma < 1 and 0 < self.tau <= 1 and self.grad_clip > 0):
+            raise UserError("need --lr > 0, 0 < --gamma < 1, 0 < --tau <= 1 and --grad-clip > 0")
+        if self.eps_start is None:
+            self.eps_start = 0.9 if self.init is None else 0.3
+        if not (0 <= self.eps_end <= self.eps_start <= 1 and self.eps_decay > 0):
+            raise UserError("need 0 <= --eps-end <= --eps-start <= 1 and --eps-decay > 0")
+        if not 0 <= self.workers <= 16:
+            raise UserError(f"--workers must be 0 (env in the learner's process) to 16 env worker processes, got {self.workers}")
+        if self.eval_episodes is not None and self.eval_episodes <= 0:
+            raise UserError(f"--eval-episodes must be positive, got {self.eval_episodes}")
+        _check_device(self.device)
+        if self.scenes:
+            from lvs.scenes import load_scene
+
+            for sid in self.scenes:
+                try:
+                    load_scene(sid)
+                except ValueError as e:
+                    raise UserError(f"--scene: {e}") from None
+        if self.init is not None:
+            self.model_config = self._init_model_config()
+        else:
+            try:
+                res = check_resolution(self.resolution or 128)
+            except ValueError as e:
+                raise UserError(str(e)) from None
+            self.model_config = ModelConfig(name=self.model, resolution=res, smooth=self.smooth or 0)
+        if self.smooth is not None:
+            self.model_config.smooth = self.smooth
+        if self.val is not None:
+            from lvs.dataset import load_episodes
+
+            load_episodes(self.val, resolution=self.model_config.resolution, what="--val")  # checks it now
+
+    def _init_model_config(self) -> ModelConfig:
+        rc = read_run_config(self.init, "--init")
+        if rc.get("kind") not in (PRETRAIN_KIND, FINETUNE_KIND) or "model" not in rc:
+            raise UserError(f"--init {self.init} is a {rc.get('kind', 'unknown')!r} directory, not an lvs pretrain or finetune run")
+        mcfg = ModelConfig.from_dict(rc["model"])
+        if mcfg.name not in ONLINE_MODELS:
+            raise UserError(f"--init {self.init} is a {mcfg.name!r} model, which has no single-frame Q form; use {', '.join(ONLINE_MODELS)}")
+        if self.resolution is not None and self.resolution != mcfg.resolution:
+            raise UserError(f"--init {self.init} was trained at {mcfg.resolution}x{mcfg.resolution} but --resolution is {self.resolution}; "
+                            "drop --resolution or use a run of that resolution")
+        return mcfg
+
+    def identity(self) -> dict:
+        return _identity(self, ("steps", "out", "device", "workers", "threads", "eval_every", "checkpoint_every",
+                                "eval_episodes", "compile"))
+
+
+def _check_device(device: str) -> None:
+    if device.startswith("cuda"):
+        import torch  # only when a GPU is asked for
+
+        if not torch.cuda.is_available():
+            raise UserError(f"--device {device}: no CUDA device here; use --device cpu")
+    elif device != "cpu":
+        raise UserError(f"unknown --device {device!r}; use cpu or cuda")
