@@ -304,34 +304,42 @@ def _progress(cfg: DatagenConfig, done_eps: int):
 @contextlib.contextmanager
 def quiet_libraries():
     """LeRobot and HF datasets print a progress bar per episode and per merge step; keep only ours.
-    Every process-wide setting changed here (``TQDM_DISABLE``, the root logger's level, HF datasets'
-    progress bars) is restored on exit, so a stage that runs after datagen in the same process (the
-    demo's pretrain and finetune) keeps its progress bars and logging."""
+    Every process-wide setting changed here is restored on exit, so a stage that runs after datagen
+    in the same process (the demo's pretrain and finetune) keeps its progress bars and logging:
+
+    - tqdm is imported first, so it binds its ``TQDM_*`` environment defaults without the
+      ``TQDM_DISABLE`` set below, which only the worker processes spawned meanwhile inherit;
+    - LeRobot's merge bars (``lerobot.datasets.aggregate``) are silenced for the duration;
+    - the root logger's level and HF datasets' progress bars are put back as they were.
+    """
+    import functools
     import logging
+    import types
+
+    import tqdm
+    from lerobot.datasets import aggregate
+
+    import datasets as hf  # Hugging Face datasets (LeRobot's dependency), not our datasets/ folder
 
     saved_env = os.environ.get("TQDM_DISABLE")
     root = logging.getLogger()
     saved_level = root.level
-    hf = None
-    try:
-        import datasets as hf  # Hugging Face datasets (LeRobot's dependency), not our datasets/ folder
-
-        hf_was_enabled = hf.is_progress_bar_enabled()
-    except Exception:  # pragma: no cover
-        hf = None
-    os.environ["TQDM_DISABLE"] = "1"  # read by tqdm bars we don't create (ours passes disable=False)
+    hf_was_enabled = hf.is_progress_bar_enabled()
+    saved_tqdm = aggregate.tqdm
+    os.environ["TQDM_DISABLE"] = "1"
     root.setLevel(logging.WARNING)
-    if hf is not None:
-        hf.disable_progress_bars()
+    hf.disable_progress_bars()
+    aggregate.tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm.tqdm, disable=True))
     try:
         yield
     finally:
+        aggregate.tqdm = saved_tqdm
         if saved_env is None:
             os.environ.pop("TQDM_DISABLE", None)
         else:
             os.environ["TQDM_DISABLE"] = saved_env
         root.setLevel(saved_level)
-        if hf is not None and hf_was_enabled:
+        if hf_was_enabled:
             hf.enable_progress_bars()
 
 

@@ -179,6 +179,19 @@ class World:
         depth = zbuffer_to_depth(np.asarray(zbuf, dtype=np.float32).reshape(n, n))
         return np.ascontiguousarray(rgb), depth
 
+    def add_disc(self, center, radius: float, rgba=(1.0, 0.0, 0.0, 1.0)) -> int:
+        """A thin disc (2 mm) at ``center`` whose faces point along the world x axis - facing a camera
+        at heading 0 - as a calibration target: a circle parallel to the image plane projects to a
+        circle centred on the projection of its centre. Returns the body id."""
+        vs = p.createVisualShape(p.GEOM_CYLINDER, radius=radius, length=0.002, rgbaColor=list(rgba),
+                                 physicsClientId=self.client)
+        q = p.getQuaternionFromEuler([0, math.pi / 2, 0])
+        return p.createMultiBody(baseMass=0, baseVisualShapeIndex=vs, basePosition=list(center), baseOrientation=q,
+                                 physicsClientId=self.client)
+
+    def remove_body(self, body: int) -> None:
+        p.removeBody(body, physicsClientId=self.client)
+
     def close(self) -> None:
         if self.client is not None and p.isConnected(self.client):
             p.disconnect(self.client)

@@ -215,3 +215,21 @@ def test_bad_inputs_one_line_exit_2_and_nothing_touched(tmp_path, train_ds):
     assert (other / "meta" / "info.json").read_text() == "{}"
     assert snapshot(train_ds) == before
     assert not (tmp_path / "a").exists()
+
+
+def test_datagen_in_process_leaves_no_process_wide_state(tmp_path):
+    """`lvs demo` runs datagen, then pretrain and finetune, in one process: datagen silences the
+    libraries' progress bars only while it runs, so the later stages' bars still show."""
+    code = f"""
+import io, logging, os
+from datagen.generate import DatagenConfig, run
+level = logging.getLogger().level
+run(DatagenConfig(out={str(tmp_path / 'd')!r}, split="train", episodes=1, seed=0, resolution=64, shard_size=1))
+from tqdm import tqdm
+import datasets
+bar = tqdm(total=1, file=io.StringIO())
+print(bar.disable, os.environ.get("TQDM_DISABLE"), logging.getLogger().level == level, datasets.is_progress_bar_enabled())
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.split() == ["False", "None", "True", "True"], r.stdout

@@ -73,12 +73,16 @@ def test_oracle_rollout_reaches_goal_and_truncation():
             assert rec.final_position_error_m <= 0.2
             assert sum(rec.rewards) > 0
     assert wins >= 4
-    # a policy that only turns in circles hits the step limit (truncation, not termination)
+    # driving straight, away from a goal behind the robot, in open space: the step limit ends the
+    # episode as a truncation - no collision, no success, not terminated
     env2 = gym.make("lvs/ServoNav-v0", resolution=64, max_steps=5).unwrapped
-    env2.reset(options={"episode": ep})
-    for i in range(5):
-        _, _, term, trunc, info = env2.step(0 if i % 2 else 6)
-    assert trunc or term
+    x, y, th = ep.start_pose  # sampled starts have 1 m open ahead
+    behind = (x - 2.0 * np.cos(th), y - 2.0 * np.sin(th), th)
+    env2.reset(options={"episode": Episode(ep.scene, ep.start_pose, behind)})
+    out = [env2.step(3) for _ in range(5)]
+    assert [o[2:4] for o in out] == [(False, False)] * 4 + [(False, True)]
+    info = out[-1][4]
+    assert info["steps"] == 5 and not info["collision"] and not info["success"]
     env.close()
     env2.close()
 

@@ -110,6 +110,50 @@ def test_eval_bad_inputs(eval_dataset, tiny_datasets, tmp_path):
     one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "b", "--method", run_dir), "resolution")
 
 
+def test_eval_of_a_run_with_corrupt_weights_is_one_line(eval_dataset, tmp_path):
+    from train.models import ModelConfig, build_model, save_model
+
+    run_dir = tmp_path / "broken"
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)), run_dir)
+    (run_dir / "model.safetensors").write_bytes(b"\xff" * 64)  # a header length far past the file
+    r = _lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", run_dir)
+    lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
+    assert r.returncode == 2 and len(lines) == 1, r.stderr[-2000:]
+    assert "model.safetensors" in lines[0] and "corrupt" in lines[0]
+    assert not (tmp_path / "c").exists()
+
+
+def test_every_controller_explains_its_last_action(eval_dataset, tmp_path):
+    """The Controller protocol's explain(): the 7 action values the last act() chose from (argmax =
+    the action) and, for controllers that read one, the correspondence map they saw."""
+    from lvs.controllers import Explanation, Oracle
+    from lvs.dataset import load_episodes
+    from lvs.env import ServoNavEnv
+    from lvs.rollout import run_episode
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+    from lvs.sources import CorrespondenceSource
+
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)), tmp_path / "m")
+    eset = load_episodes(eval_dataset, 2)
+    env = ServoNavEnv(scenes=eset.scenes, resolution=64, max_steps=5)
+    seen = []
+
+    def hook(obs, info, action, reward, term, trunc, ninfo, ctrl):
+        why = ctrl.explain()
+        assert isinstance(why, Explanation) and why.values.shape == (7,)
+        assert int(np.argmax(why.values)) == action
+        seen.append((ctrl.name, why.correspondence is not None))
+
+    ctrls = [Oracle(), IBVS("gt4", "gtdepth"), PolicyController.from_run(tmp_path / "m", CorrespondenceSource(smooth=5))]
+    for ctrl in ctrls:
+        for ep in eset.episodes:
+            run_episode(env, ctrl, ep, on_step=hook)
+    env.close()
+    assert {n for n, has_map in seen if has_map} == {"m@smooth5"}
+    assert {n for n, _ in seen} >= {"oracle", "m@smooth5"}
+
+
 def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_datasets, tmp_path):
     from train.pretrain import PretrainConfig, run
 

@@ -149,3 +149,52 @@ def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
     evals = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if "eval_success_rate" in l]
     first, last = evals[0]["eval_success_rate"], evals[-1]["eval_success_rate"]
     assert last > first, [e["eval_success_rate"] for e in evals]
+
+
+def _short_finetune(init, out, *extra):
+    return _lvs("finetune", "--init", init, "--out", out, "--steps", "8", "--batch-size", "16", "--learning-starts", "32",
+                "--buffer-size", "200", "--scene", "textured_0000", "--workers", "0", "--no-compile", "--threads", "1",
+                *extra)
+
+
+def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets, tmp_path):
+    """The Q-network reads the policy's own features: a --coords run's encoder gets its 5 channels."""
+    from train.configs import ModelConfig
+    from train.pretrain import PretrainConfig, run as pretrain
+
+    train, test = tiny_datasets
+    init = pretrain(PretrainConfig(dataset=train, model=ModelConfig(coords=True, head_hidden=16), out=tmp_path / "pre",
+                                   steps=4, batch_size=8, checkpoint_every=4))
+    out = tmp_path / "ft"
+    r = _short_finetune(init, out, "--val", test, "--eval-every", "8")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((out / "checkpoints" / "update-0000008" / "state.json").read_text())["updates"] == 8
+    assert json.loads((out / "config.json").read_text())["model"]["coords"] is True
+    res = tmp_path / "res"
+    r = _lvs("eval", "--dataset", test, "--out", res, "--method", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((res / "results.json").read_text())["methods"]["ft"]["episodes"] == 3
+
+
+def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, tmp_path):
+    """`lvs eval` and the finetune's periodic evaluation both end an episode at the dataset's
+    max_steps (here 3), not at the training episodes' --max-steps (50)."""
+    import shutil
+
+    from train.pretrain import PretrainConfig, run as pretrain
+
+    train, test = tiny_datasets
+    short = tmp_path / "test-3steps"
+    shutil.copytree(test, short)
+    meta = json.loads((short / "meta" / "lvs.json").read_text())
+    meta["max_steps"] = 3
+    (short / "meta" / "lvs.json").write_text(json.dumps(meta))
+    init = pretrain(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "pre", steps=2, batch_size=8, checkpoint_every=2))
+    out = tmp_path / "ft"
+    r = _short_finetune(init, out, "--val", short, "--eval-every", "8")
+    assert r.returncode == 0, r.stderr[-2000:]
+    evals = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if "eval_steps" in l]
+    assert len(evals) == 2 and all(e["eval_steps"] <= 3 for e in evals), evals
+    res = tmp_path / "res"
+    assert _lvs("eval", "--dataset", short, "--out", res, "--method", out).returncode == 0
+    assert json.loads((res / "results.json").read_text())["methods"]["ft"]["steps"] <= 3

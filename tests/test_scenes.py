@@ -58,4 +58,24 @@ def test_occupancy_and_collision_agree():
         wall = next(b for b in s.boxes if b.kind == "wall")
         assert s.collides(wall.center[0], wall.center[1])
         assert s.collides(-1.0, -1.0)  # outside the building
-        assert ROBOT_RADIUS > 0
+
+
+def test_the_robot_disc_collides_within_its_radius_of_a_wall():
+    """collides() uses the robot's radius: a disc centred 1 cm less than ROBOT_RADIUS from a wall's
+    face collides, one 1 cm more does not (in open floor otherwise)."""
+    s = make_scene("nontextured", 0)
+    checked = 0
+    for w in (b for b in s.boxes if b.kind == "wall"):
+        (cx, cy, _), (hx, hy, _) = w.center, w.half
+        for sign in (-1, 1):
+            # the middle of a long face, stepping away along its normal
+            if hx < hy:
+                at = lambda d: (cx + sign * (hx + d), cy)
+            else:
+                at = lambda d: (cx, cy + sign * (hy + d))
+            far = at(ROBOT_RADIUS + 0.01)
+            if s.inside(*far) and s.clearance_at(*far) == pytest.approx(ROBOT_RADIUS + 0.01, abs=1e-6):
+                assert not s.collides(*far)
+                assert s.collides(*at(ROBOT_RADIUS - 0.01))
+                checked += 1
+    assert checked >= 4
