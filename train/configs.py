@@ -180,6 +180,7 @@ class PretrainConfig:
 
 @dataclass
 class FinetuneConfig:
+    # --- where from, where to
     out: Path
     """Run folder (rerun the same command to resume after an interruption)."""
     init: Path | None = None
@@ -190,12 +191,16 @@ class FinetuneConfig:
     """DQN updates (one per environment step after --learning-starts); a rerun with more extends the run."""
     resolution: int | None = None
     """Image size from scratch (64, 128, 256); with --init it must match the run."""
+    # --- the task
     reward: str = "dist-minimize"
     """dist-minimize (the paper's) or progress (Sadeghi's)."""
     distance: str = "polar"
     """Distance the reward uses: polar (d_polar) or pose (LaValle)."""
     success_bonus: float = 0.0
     """Reward added on success (the authors' code used 50; off by default)."""
+    smooth: int | None = None
+    """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
+    # --- DQN (the paper, the authors' code)
     batch_size: int = 128
     """Minibatch size."""
     lr: float = 1e-5
@@ -216,20 +221,21 @@ class FinetuneConfig:
     """Double DQN targets (online net picks a', target net scores it)."""
     grad_clip: float = 1.0
     """Gradients clamped to +- this value (the authors)."""
+    # --- exploration
     eps_start: float | None = None
     """Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init."""
     eps_end: float = 0.05
     """Final epsilon."""
     eps_decay: float = 10000.0
     """Epsilon time constant in environment steps: eps_end + (eps_start - eps_end) exp(-t / eps_decay)."""
+    # --- the Q-network
     freeze_encoder: bool = False
     """Train only the action head (the inverse-dynamics baseline)."""
     calibrate_head: bool = True
     """With --init: rescale the pretrained logits to the returns' scale before the first update (argmax kept)."""
     dueling: bool = True
     """Dueling Q = V(s) + A(s, a) - mean A: a new state-value stream beside the (pretrained) action head."""
-    smooth: int | None = None
-    """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
+    # --- evaluation and checkpoints
     val: Path | None = None
     """Dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/."""
     eval_every: int = 1000
@@ -240,22 +246,23 @@ class FinetuneConfig:
     """Updates between checkpoints."""
     max_steps: int = 50
     """Step limit of the training episodes (evaluation uses the --val dataset's own)."""
-    scenes: list[str] = field(default_factory=list)
-    """Training scene id (repeatable). Default: the train split's scenes."""
+    # --- training episodes, machine
     device: str = "cpu"
     """cpu or cuda."""
+    threads: int | None = None
+    """Torch CPU threads of the learner (default: torch's choice)."""
     seed: int = 0
     """Seed of initialisation, exploration, episodes and minibatches."""
     workers: int = 2
     """Env worker processes, each stepping its own episode while the learner updates; 0 runs the env in the learner's process."""
+    scenes: list[str] = field(default_factory=list)
+    """Training scene id (repeatable). Default: the train split's scenes."""
     amp: bool = True
     """bfloat16 autocast of the encoder on the CPU (head and loss stay float32)."""
     compile: bool = True
     """torch.compile the encoder for the minibatch passes (about a minute to compile, then ~1.4x faster updates)."""
     channels_last: bool = True
     """Channels-last memory format of the encoder's tensors."""
-    threads: int | None = None
-    """Torch CPU threads of the learner (default: torch's choice)."""
 
     def __post_init__(self):
         from lvs.camera import check_resolution
