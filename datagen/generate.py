@@ -40,7 +40,7 @@ from lvs.proc import die_with_parent
 from lvs.geometry import ACTIONS, DEFAULT_MAX_STEPS, d_polar, range_class
 from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
 
-SPLIT_CODES = {"train": 0, "test": 1}
+SPLIT_CODES = {"train": 0, "test": 1, "val": 2}
 MAX_PAIR_TRIES = 200
 
 
@@ -61,7 +61,7 @@ class DatagenConfig:
     def __post_init__(self):
         self.out = Path(self.out)
         if self.split not in SPLIT_CODES:
-            raise UserError(f"unknown split {self.split!r}; use --split train or --split test")
+            raise UserError(f"unknown split {self.split!r}; use --split train, val or test")
         if self.episodes <= 0:
             raise UserError(f"--episodes must be a positive number of episodes, got {self.episodes}")
         try:
@@ -310,6 +310,8 @@ def quiet_libraries():
     - tqdm is imported first, so it binds its ``TQDM_*`` environment defaults without the
       ``TQDM_DISABLE`` set below, which only the worker processes spawned meanwhile inherit;
     - LeRobot's merge bars (``lerobot.datasets.aggregate``) are silenced for the duration;
+    - HF datasets' progress bars are disabled, and LeRobot's ``SuppressProgressBars`` (which
+      re-enables them on exit, whatever they were) may not turn them back on meanwhile;
     - the root logger's level and HF datasets' progress bars are put back as they were.
     """
     import functools
@@ -320,20 +322,22 @@ def quiet_libraries():
     from lerobot.datasets import aggregate
 
     import datasets as hf  # Hugging Face datasets (LeRobot's dependency), not our datasets/ folder
+    from datasets.utils import logging as hf_logging
 
     saved_env = os.environ.get("TQDM_DISABLE")
     root = logging.getLogger()
     saved_level = root.level
     hf_was_enabled = hf.is_progress_bar_enabled()
-    saved_tqdm = aggregate.tqdm
+    saved_tqdm, saved_enable = aggregate.tqdm, hf_logging.enable_progress_bar
     os.environ["TQDM_DISABLE"] = "1"
     root.setLevel(logging.WARNING)
     hf.disable_progress_bars()
     aggregate.tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm.tqdm, disable=True))
+    hf_logging.enable_progress_bar = lambda: None
     try:
         yield
     finally:
-        aggregate.tqdm = saved_tqdm
+        aggregate.tqdm, hf_logging.enable_progress_bar = saved_tqdm, saved_enable
         if saved_env is None:
             os.environ.pop("TQDM_DISABLE", None)
         else:

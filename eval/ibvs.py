@@ -1,24 +1,32 @@
-"""Classical image-based visual servoing (IBVS) for the planar robot, as a Controller.
+"""Classical image-based visual servoing (IBVS) for the planar robot, as a Controller, executed as
+the authors' code does (GMU-vision-robotics/View-Invariant-Visual-Servoing-for-Navigation,
+``visual_servoing/util_visual_servoing.py``).
 
-Camera velocity ``[v_x, v_z, omega_y]`` (OpenCV camera frame); the robot can move forward (``v_z``)
-and turn (``omega_y``, about the camera's downward y axis, so a CCW robot turn is ``-omega_y``).
-The interaction matrix of an image point (u, v) at depth Z, with (u0, v0) the principal point:
+1. **Features.** ``gt4``: the ground-truth correspondences of a grid of pixels - the authors' is
+   7 x 7, at 256x256 the first point 31 px in, spacing 32 px, so every feature keeps a margin from
+   the border; scaled to the resolution - the 4 with the largest L1 offset (our default grid is
+   denser: see ``GAIN`` below); ``gtdense``: every 4th valid pixel of the GT map;
+   ``sift`` / ``orb`` / ``akaze``: keypoints matched between the current and the goal image.
+2. **Control law.** The camera velocity ``[v_x, v_z, omega_y]`` (OpenCV camera frame: x right, y down,
+   z forward) is ``v_c = -gain L^+ (s - s*)`` over the stacked points, with the planar interaction
+   matrix of a point (u, v) at depth Z, (u0, v0) the principal point::
 
-    [[-f/Z, (u-u0)/Z, -(f + (u-u0)^2/f)],
-     [0,    (v-v0)/Z, -(u-u0)(v-v0)/f]]
+       [[-f/Z, (u-u0)/Z, -(f + (u-u0)^2/f)],
+        [0,    (v-v0)/Z, -(u-u0)(v-v0)/f]]
 
-The lateral column is dropped (no side motion). Control law: ``[v_z, omega_y] = -gain * L^+ (s - s*)``
-over the stacked points, with ``s`` the current and ``s*`` the goal image positions of the matched
-features, ``L`` taken at the current features and depths. Without depth only the omega column is used
-and ``v = 0.1`` m/step.
+   A CCW robot turn is ``-omega_y`` (the camera's y axis points down).
+3. **Execution.** ``(v_x, v_z, -omega_y)`` is a *virtual target pose* relative to the robot: ``v_z``
+   ahead, ``v_x`` to the right, the heading turned by ``-omega_y``. The robot takes one step toward it
+   with the goal-frame unicycle law (K_alpha 1, K_beta -0.3, ``v = min(0.5 rho, 0.1)``, omega clipped
+   to +-pi/4): snapped to the nearest of the 7 actions (0.1 m each; the default), or as a continuous
+   step of length ``v`` (``continuous``, for comparison).
+4. **Stopping.** IBVS stops (``STOP``) when the mean squared point error is below 25 px^2 at 256x256
+   (scaled with the resolution) or when no feature matches; the authors also stop when the law's
+   ``v`` falls below 0.02 m (``min_v``; off by default, chosen on val).
 
-Execution as a discrete action, as the authors' IBVS ("executed as one unicycle step"): the command
-is per step, so the step's heading change is ``theta_dot * 1 step``, clipped to [-pi/4, pi/4], and
-the nearest of the 7 heading offsets is taken; the robot then moves its fixed 0.1 m (the commanded
-``v`` only enters through the least-squares coupling with omega). Measured on the first 30
-paper-test episodes, this beat reading the command as a curvature (53% vs. 20% success with gt4). Stopping rule: IBVS stops (``STOP``) when the RMS feature error is
-below 5 px at 256x256 (scaled with the resolution) or fewer than 4 features are matched (the views no
-longer overlap) - the episode then ends, a failure unless the robot is already within 0.2 m.
+Without depth (``nodepth``) only omega is computed, from the rotation column (gain 0.5, stopping
+below 500 px^2 at 256x256, as the authors), and the robot moves 0.1 m per step. The other depth
+sources: ``gtdepth``, ``constdepth`` (4 m), ``noisydepth`` (GT + N(0, 0.5 m)).
 """
 
 from __future__ import annotations
@@ -29,14 +37,23 @@ import zlib
 import numpy as np
 
 from lvs.camera import Intrinsics
-from lvs.controllers import STOP, Explanation
+from lvs.controllers import STOP, Explanation, Motion
+from lvs.geometry import HEADING_OFFSETS, nearest_action, unicycle_command
 from lvs.sources import KEYPOINTS, KeypointMatcher
-from lvs.geometry import HEADING_OFFSETS, STEP_FORWARD
 
 FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")
 DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
 CONST_DEPTH = 4.0
 NOISY_DEPTH_SIGMA = 0.5
+#: the authors' settings, at 256x256 where they are in pixels
+AUTHORS_GAIN, GAIN_NODEPTH = 0.25, 0.5
+STOP_MSE_PX2, STOP_MSE_NODEPTH_PX2 = 25.0, 500.0
+GRID_MARGIN_PX, GRID_POINTS = 31, 7
+MIN_V = 0.02
+#: our defaults, chosen on the validation split (180 episodes of `lvs datagen --split val --seed 1`,
+#: README "IBVS"): a denser 49 x 49 grid 15 px in from the border and gain 0.15 (81.1% there, the
+#: authors' 7 x 7 grid, 31 px, gain 0.25: 65.6%); the stopping rule was left as theirs
+GAIN, DEFAULT_GRID, DEFAULT_MARGIN_PX = 0.15, 49, 15.0
 
 
 def interaction_matrix(uv: np.ndarray, Z: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -53,27 +70,40 @@ def interaction_matrix(uv: np.ndarray, Z: np.ndarray, K: Intrinsics) -> np.ndarr
     return L
 
 
-def _nms_top(points: np.ndarray, score: np.ndarray, k: int, min_dist: float) -> np.ndarray:
-    order = np.argsort(-score)
-    keep: list[int] = []
-    for i in order:
-        if all(np.hypot(*(points[i] - points[j])) >= min_dist for j in keep):
-            keep.append(i)
-            if len(keep) == k:
-                break
-    return np.asarray(keep, dtype=int)
+def camera_velocity(cur: np.ndarray, goal: np.ndarray, Z: np.ndarray, K: Intrinsics, gain: float = GAIN) -> np.ndarray:
+    """``[v_x, v_z, omega_y] = -gain L^+ (s - s*)`` for current / goal pixel positions ``(N, 2)``."""
+    return -gain * (np.linalg.pinv(interaction_matrix(cur, Z, K)) @ (cur - goal).reshape(-1))
+
+
+def virtual_target(vx: float, vz: float, omega_y: float) -> tuple[float, float, float]:
+    """The camera velocity as a target pose in the robot's frame (x forward, y left, heading CCW):
+    ``v_z`` ahead, ``v_x`` to the right, turned by ``-omega_y``."""
+    return (vz, -vx, -omega_y)
+
+
+def grid_pixels(resolution: int, margin_px: float = GRID_MARGIN_PX, points: int = GRID_POINTS) -> np.ndarray:
+    """The authors' feature grid - 7 x 7, ``margin_px`` in from the border, 32 px apart at 256x256 -
+    scaled to ``resolution`` (``points`` per side for a denser one): ``(points^2, 2)`` integer pixel
+    positions (u, v)."""
+    g = np.floor(np.linspace(margin_px, 254 - margin_px, points) * resolution / 256.0).astype(int)
+    u, v = np.meshgrid(g, g)
+    return np.stack([u.ravel(), v.ravel()], 1)
 
 
 class IBVS:
-    """IBVS with a chosen feature source and depth source (see module docstring)."""
+    """IBVS with a feature source and a depth source (see the module docstring)."""
 
-    def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float = 0.25, seed: int = 0,
-                 dense_stride: int = 4):
+    def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
+                 dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
+                 margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V):
         if features not in FEATURES:
             raise ValueError(f"unknown IBVS features {features!r}; use one of {', '.join(FEATURES)}")
         if depth not in DEPTHS:
             raise ValueError(f"unknown IBVS depth {depth!r}; use one of {', '.join(DEPTHS)}")
-        self.features, self.depth, self.gain = features, depth, gain
+        self.features, self.depth = features, depth
+        self.gain = gain if gain is not None else (GAIN_NODEPTH if depth == "nodepth" else GAIN)
+        self.stop_mse = stop_mse if stop_mse is not None else (STOP_MSE_NODEPTH_PX2 if depth == "nodepth" else STOP_MSE_PX2)
+        self.continuous, self.margin_px, self.grid, self.min_v = continuous, margin_px, int(grid), min_v
         self.name = f"ibvs-{features}-{depth}"
         self.seed = seed
         self.dense_stride = dense_stride
@@ -96,21 +126,23 @@ class IBVS:
     # ------------------------------------------------------------------ features
     def matches(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         """Current and goal pixel positions ``(N, 2)`` of the matched features."""
+        if self.features not in ("gt4", "gtdense"):
+            return self._matcher.match(obs["rgb"], obs["goal_rgb"])
         cmap = obs["correspondence"]
-        n = cmap.shape[0]
-        if self.features in ("gt4", "gtdense"):
+        if self.features == "gt4":
+            u, v = grid_pixels(cmap.shape[0], self.margin_px, self.grid).T
+            keep = cmap[v, u, 2] > 0.5
+            u, v = u[keep], v[keep]
+        else:
             v, u = np.nonzero(cmap[..., 2] > 0.5)
-            if self.features == "gtdense":
-                keep = (u % self.dense_stride == 0) & (v % self.dense_stride == 0)
-                u, v = u[keep], v[keep]
-            cur = np.stack([u, v], 1).astype(float)
-            goal = cur + cmap[v, u, :2]
-            if self.features == "gt4" and len(cur) > 4:
-                mag = np.hypot(cmap[v, u, 0], cmap[v, u, 1])
-                sel = _nms_top(cur, mag, 4, min_dist=n / 16)
-                cur, goal = cur[sel], goal[sel]
-            return cur, goal
-        return self._matcher.match(obs["rgb"], obs["goal_rgb"])
+            keep = (u % self.dense_stride == 0) & (v % self.dense_stride == 0)
+            u, v = u[keep], v[keep]
+        cur = np.stack([u, v], 1).astype(float)
+        off = cmap[v, u, :2].astype(float)
+        if self.features == "gt4" and len(cur) > 4:
+            top = np.argsort(np.abs(off).sum(1), kind="stable")[-4:]  # the 4 largest L1 offsets
+            cur, off = cur[top], off[top]
+        return cur, cur + off
 
     def _depths(self, obs: dict, cur: np.ndarray) -> np.ndarray:
         if self.depth == "constdepth":
@@ -125,24 +157,22 @@ class IBVS:
 
     # ------------------------------------------------------------------ control
     def command(self, obs: dict) -> tuple[float, float] | None:
-        """``(v, theta_dot)`` for the robot, or None when IBVS stops."""
+        """The step's ``(v, heading change)`` in metres and radians, or None when IBVS stops."""
         cur, goal = self.matches(obs)
         n = obs["rgb"].shape[0]
-        if len(cur) < 4:
+        if len(cur) == 0:
             return None
-        err = (cur - goal).reshape(-1)
-        if math.sqrt(float(np.mean(np.sum((cur - goal) ** 2, 1)))) < 5.0 * n / 256:
+        if float(np.mean(np.sum((cur - goal) ** 2, 1))) < self.stop_mse * (n / 256.0) ** 2:
             return None
-        K = self.K
-        if self.depth == "nodepth":
-            L = interaction_matrix(cur, np.ones(len(cur)), K)[:, 2:3]
-            w = float(-self.gain * (np.linalg.pinv(L) @ err)[0])
-            return STEP_FORWARD, -w
-        L = interaction_matrix(cur, self._depths(obs, cur), K)[:, 1:3]
-        vz, w = -self.gain * (np.linalg.pinv(L) @ err)
-        return float(vz), float(-w)
+        if self.depth == "nodepth":  # omega only, from the rotation column; v = 0.1 m
+            L = interaction_matrix(cur, np.ones(len(cur)), self.K)[:, 2:3]
+            w_y = float(-self.gain * (np.linalg.pinv(L) @ (cur - goal).reshape(-1))[0])
+            return 0.1, float(np.clip(-w_y, -math.pi / 4, math.pi / 4))
+        vx, vz, w_y = camera_velocity(cur, goal, self._depths(obs, cur), self.K, self.gain)
+        v, w = unicycle_command((0.0, 0.0, 0.0), virtual_target(vx, vz, w_y))
+        return None if v < self.min_v else (v, w)
 
-    def act(self, observation: dict, info: dict) -> int:
+    def act(self, observation: dict, info: dict):
         if self.K is None or self.K.width != observation["rgb"].shape[1]:
             from lvs.camera import renderer_intrinsics
 
@@ -150,8 +180,6 @@ class IBVS:
         cmd = self.command(observation)
         if cmd is None:
             return STOP
-        _, th_dot = cmd
-        dtheta = float(np.clip(th_dot, -math.pi / 4, math.pi / 4))
-        offs = np.asarray(HEADING_OFFSETS)
-        self._values = -np.abs(offs - dtheta).astype(np.float32)
-        return int(np.argmax(self._values))
+        v, dtheta = cmd
+        self._values = -np.abs(np.asarray(HEADING_OFFSETS) - dtheta).astype(np.float32)
+        return Motion(v, dtheta) if self.continuous else nearest_action(dtheta)

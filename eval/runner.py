@@ -25,16 +25,46 @@ from lvs.errors import UserError
 IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 
 
+IBVS_OPTIONS = ("@continuous, @gainG, @stopPX2 (mean squared error at 256x256), @marginPX (grid margin at 256x256), "
+                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres)")
+
+
+def make_ibvs(method: str, seed: int = 0) -> IBVS:
+    """``ibvs[-FEATURES-DEPTH][@option...]``, e.g. ``ibvs-gt4-gtdepth@continuous@gain0.5``."""
+    base, *opts = method.split("@")
+    base = "ibvs-gt4-gtdepth" if base == "ibvs" else base
+    parts = base.split("-")
+    if base not in IBVS_VARIANTS or len(parts) != 3:
+        raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}")
+    kw: dict = {}
+    for o in opts:
+        try:
+            if o == "continuous":
+                kw["continuous"] = True
+            elif o.startswith("gain"):
+                kw["gain"] = float(o[4:])
+            elif o.startswith("stop"):
+                kw["stop_mse"] = float(o[4:])
+            elif o.startswith("margin"):
+                kw["margin_px"] = float(o[6:])
+            elif o.startswith("grid"):
+                kw["grid"] = int(o[4:])
+            elif o.startswith("minv"):
+                kw["min_v"] = float(o[4:])
+            else:
+                raise ValueError(o)
+        except ValueError:
+            raise UserError(f"unknown IBVS option @{o} in {method!r}; use {IBVS_OPTIONS}") from None
+    ctrl = IBVS(parts[1], parts[2], seed=seed, **kw)
+    ctrl.name = method
+    return ctrl
+
+
 def make_controller(method: str, resolution: int, seed: int = 0):
     if method == "oracle":
         return Oracle()
     if method.startswith("ibvs"):
-        if method == "ibvs":
-            return IBVS("gt4", "gtdepth", seed=seed)
-        parts = method.split("-")
-        if method not in IBVS_VARIANTS or len(parts) != 3:
-            raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}")
-        return IBVS(parts[1], parts[2], seed=seed)
+        return make_ibvs(method, seed)
     path, *opts = method.split("@")
     if not Path(path).exists():
         raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")

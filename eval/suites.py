@@ -123,8 +123,8 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
                          f"{_pct(r['success_rate_long'])} | {PAPER_TABLE2.get(rd, '–')} |")
     elif suite == "table3":
         fams = ("textured", "nontextured", "corridor")
-        lines += ["| method | ours textured | ours non-textured | ours corridor | paper textured | paper non-textured | paper corridor |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["| method | ours textured | ours non-textured | ours corridor | ours overall | collisions | paper textured | paper non-textured | paper corridor |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for m, key in names.items():
             r = meth[key]
             label, paper = PAPER_TABLE3.get(m, (None, None))
@@ -133,7 +133,8 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
             by = r["success_rate_by_family"]
             ours = [_pct(by[f]["rate"]) if f in by else "–" for f in fams]
             paper = paper or ("–", "–", "–")
-            lines.append(f"| {label or key} (`{key}`) | " + " | ".join(ours) + " | " + " | ".join(map(str, paper)) + " |")
+            lines.append(f"| {label or key} (`{key}`) | " + " | ".join(ours) + f" | {_pct(r['success_rate'])} | {r['collisions']} / {r['episodes']} | "
+                         + " | ".join(map(str, paper)) + " |")
     else:
         import matplotlib
 

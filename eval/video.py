@@ -26,7 +26,7 @@ def _panel(img: np.ndarray, title: str) -> np.ndarray:
     return p
 
 
-def _bars(values: np.ndarray, action: int) -> np.ndarray:
+def _bars(values: np.ndarray, action) -> np.ndarray:
     """The 7 action values as a bar chart; the chosen action in orange."""
     p = np.full((PANEL, PANEL, 3), 255, np.uint8)
     cv2.putText(p, "action values", (4, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
@@ -43,7 +43,10 @@ def _bars(values: np.ndarray, action: int) -> np.ndarray:
         color = (255, 140, 0) if i == action else (70, 110, 200)
         cv2.rectangle(p, (x0, bottom - h), (x0 + w, bottom), color, -1)
         cv2.putText(p, str(i), (x0 + w // 3, bottom + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    name = _NAMES[action] if 0 <= action < 7 else "stop"
+    if not isinstance(action, (int, np.integer)):  # a continuous Motion
+        name, action = f"turn {np.degrees(action.heading_offset):+.0f} deg", -1
+    else:
+        name = _NAMES[action] if 0 <= action < 7 else "stop"
     cv2.putText(p, f"-> {name}", (4, PANEL - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     return p
 

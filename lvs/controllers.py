@@ -16,12 +16,21 @@ from typing import Protocol
 import numpy as np
 
 from lvs.episodes import Episode
-from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS, d_polar, polar_errors
+from lvs.geometry import HEADING_OFFSETS, NUM_ACTIONS, STEP_FORWARD, SUCCESS_RADIUS, d_polar, unicycle_command
 from lvs.scenes import OCC_RESOLUTION, ROBOT_RADIUS, Scene, load_scene
 
 
 #: What a controller returns to stop the robot (IBVS's stopping rule); the episode ends there.
 STOP = -1
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A continuous step a controller may return instead of an action index (IBVS's continuous
+    execution, for comparison): rotate by ``heading_offset``, then move ``forward`` metres."""
+
+    forward: float
+    heading_offset: float
 
 
 @dataclass
@@ -39,8 +48,8 @@ class Controller(Protocol):
 
     def reset(self, episode: Episode) -> None: ...
 
-    def act(self, observation: dict, info: dict) -> int:
-        """An action index in 0..6, or ``STOP``."""
+    def act(self, observation: dict, info: dict) -> int | Motion:
+        """An action index in 0..6, ``STOP``, or a continuous :class:`Motion`."""
         ...
 
     def explain(self) -> Explanation:
@@ -118,8 +127,7 @@ class Oracle:
 
     def proposal(self, pose, goal) -> float:
         """The goal-frame controller's heading change for this step, clipped to the action range."""
-        _, alpha, beta = polar_errors(pose, goal)
-        return float(np.clip(self.k_alpha * alpha + self.k_beta * beta, -math.pi / 4, math.pi / 4))
+        return unicycle_command(pose, goal, self.k_alpha, self.k_beta)[1]
 
     def act(self, observation: dict, info: dict) -> int:
         pose = info["pose"]

@@ -21,11 +21,13 @@ from lvs.geometry import (
     DISTANCES,
     NUM_ACTIONS,
     REWARDS,
+    STEP_FORWARD,
     d_polar,
     is_success,
+    move_pose,
     step_pose,
 )
-from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
+from lvs.scenes import SPLITS, ROBOT_RADIUS, default_scene_ids, load_scene
 from lvs.sim import World
 
 DEFAULT_SCENE = "textured_0000"
@@ -49,7 +51,7 @@ class ServoNavEnv(gym.Env):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
         elif isinstance(scenes, str):
-            scenes = default_scene_ids(scenes) if scenes in ("train", "test") else [scenes]
+            scenes = default_scene_ids(scenes) if scenes in SPLITS else [scenes]
         if reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; use one of {', '.join(REWARDS)}")
         if distance not in DISTANCES:
@@ -179,8 +181,18 @@ class ServoNavEnv(gym.Env):
     def step(self, action):
         if self.episode is None:
             raise RuntimeError("call reset() before step()")
-        action = int(action)
-        new = step_pose(self.pose, action)
+        return self._move(step_pose(self.pose, int(action)))
+
+    def step_motion(self, forward: float, heading_offset: float):
+        """A continuous step (outside the 7 actions, for controllers that command one, such as
+        IBVS's continuous execution): rotate by ``heading_offset`` (clipped to +-pi/4), then move
+        ``forward`` metres (clipped to 0..0.1), with the same collision, reward and limits as ``step``."""
+        if self.episode is None:
+            raise RuntimeError("call reset() before step_motion()")
+        f = float(np.clip(forward, 0.0, STEP_FORWARD))
+        return self._move(move_pose(self.pose, f, float(np.clip(heading_offset, -np.pi / 4, np.pi / 4))))
+
+    def _move(self, new):
         self.steps += 1
         if self.world.scene.segment_collides(self.pose, new, ROBOT_RADIUS, step=0.05):
             # the robot stops where it was; the episode ends as a failure with reward 0

@@ -48,13 +48,23 @@ def chord(a):
     return 2.0 * np.abs(np.sin(np.asarray(a) / 2.0))
 
 
+def move_pose(pose, forward: float, heading_offset: float) -> tuple[float, float, float]:
+    """Pose after rotating by ``heading_offset``, then moving ``forward`` metres along the new heading."""
+    x, y, th = pose
+    th2 = wrap(th + heading_offset)
+    return (x + forward * math.cos(th2), y + forward * math.sin(th2), th2)
+
+
 def step_pose(pose, action: int) -> tuple[float, float, float]:
     """Pose after one action: rotate by its heading offset, then move ``STEP_FORWARD`` along the new heading."""
     if not 0 <= int(action) < NUM_ACTIONS:
         raise ValueError(f"action must be in 0..{NUM_ACTIONS - 1}, got {action}")
-    x, y, th = pose
-    th2 = wrap(th + HEADING_OFFSETS[int(action)])
-    return (x + STEP_FORWARD * math.cos(th2), y + STEP_FORWARD * math.sin(th2), th2)
+    return move_pose(pose, STEP_FORWARD, HEADING_OFFSETS[int(action)])
+
+
+def nearest_action(heading_offset: float) -> int:
+    """The action whose heading offset is nearest ``heading_offset``."""
+    return int(np.argmin(np.abs(np.asarray(HEADING_OFFSETS) - heading_offset)))
 
 
 def _wrap_array(a):
@@ -84,6 +94,18 @@ def d_polar(pose, goal):
     rho, alpha, beta = polar_errors(pose, goal)
     d = rho + POLAR_WEIGHT * chord(alpha) + POLAR_WEIGHT * chord(beta)
     return float(d) if np.ndim(d) == 0 else d
+
+
+#: The goal-frame unicycle law of the authors' code (their oracle and their IBVS execution).
+K_RHO, K_ALPHA, K_BETA = 0.5, 1.0, -0.3
+MAX_TURN = math.pi / 4
+
+
+def unicycle_command(pose, goal, k_alpha: float = K_ALPHA, k_beta: float = K_BETA) -> tuple[float, float]:
+    """``(v, omega)`` of the goal-frame law toward ``goal``: ``v = min(K_rho rho, STEP_FORWARD)`` and
+    ``omega = K_alpha alpha + K_beta beta`` clipped to +-pi/4, per step."""
+    rho, alpha, beta = polar_errors(pose, goal)
+    return min(K_RHO * rho, STEP_FORWARD), float(np.clip(k_alpha * alpha + k_beta * beta, -MAX_TURN, MAX_TURN))
 
 
 def d_pose(pose, goal) -> float:

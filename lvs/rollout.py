@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Callable
 
-from lvs.controllers import STOP, Controller
+from lvs.controllers import STOP, Controller, Motion
 from lvs.episodes import Episode
 from lvs.geometry import heading_error, position_error
 
@@ -42,11 +42,15 @@ def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook
     controller.reset(env.episode)
     rec = EpisodeRecord(env.episode, poses=[info["pose"]])
     while True:
-        action = int(controller.act(obs, info))
-        if action == STOP:
-            rec.stopped = True
-            break
-        nobs, reward, terminated, truncated, ninfo = env.step(action)
+        action = controller.act(obs, info)
+        if isinstance(action, Motion):  # a continuous step (IBVS's continuous execution)
+            nobs, reward, terminated, truncated, ninfo = env.step_motion(action.forward, action.heading_offset)
+        else:
+            action = int(action)
+            if action == STOP:
+                rec.stopped = True
+                break
+            nobs, reward, terminated, truncated, ninfo = env.step(action)
         if on_step is not None:
             on_step(obs, info, action, reward, terminated, truncated, ninfo, controller)
         rec.actions.append(action)

@@ -8,9 +8,13 @@ into long boxes. Families (the paper's Table III):
 - ``nontextured``: the same kind of rooms, plain-coloured walls and floor, no furniture;
 - ``corridor``: a long corridor with 90-degree turns, textured walls.
 
-Scene ids are ``"{family}_{index:04d}"``. Indices below ``TEST_INDEX_BASE`` are training scenes;
-indices from ``TEST_INDEX_BASE`` on are test scenes, which use different layout seeds and the test
-texture set (disjoint pattern generators, see ``lvs.textures``).
+Scene ids are ``"{family}_{index:04d}"``. Indices below ``VAL_INDEX_BASE`` are training scenes,
+indices from ``VAL_INDEX_BASE`` validation scenes and from ``TEST_INDEX_BASE`` on test scenes. Every
+index has its own layout seed, so the three splits never share a layout. Test scenes use the test
+texture set (disjoint pattern generators, see ``lvs.textures``); validation scenes use the train
+texture set: val exists for choosing (checkpoints, variants, settings), and giving it the test's
+unseen texture families would let those choices see test-split appearance, so the only texture
+shift stays the one the test split measures, once.
 
 Collision checks and free-space sampling use the scene's 2D footprint (exact disc-vs-box tests and a
 rasterised occupancy / clearance map); the simulator only renders.
@@ -29,10 +33,17 @@ import numpy as np
 from lvs.textures import PATTERNS, TextureSpec, random_color
 
 FAMILIES = ("textured", "nontextured", "corridor")
+VAL_INDEX_BASE = 500
 TEST_INDEX_BASE = 1000
-#: Default split, 16 train + 6 test scenes across the families (the paper's scene counts).
-DEFAULT_TRAIN_COUNTS = {"textured": 6, "nontextured": 5, "corridor": 5}
-DEFAULT_TEST_COUNTS = {"textured": 2, "nontextured": 2, "corridor": 2}
+SPLITS = ("train", "val", "test")
+#: Default split: 16 train + 6 test scenes across the families (the paper's scene counts), and 6
+#: validation scenes (2 per family) of their own.
+DEFAULT_COUNTS = {
+    "train": {"textured": 6, "nontextured": 5, "corridor": 5},
+    "val": {"textured": 2, "nontextured": 2, "corridor": 2},
+    "test": {"textured": 2, "nontextured": 2, "corridor": 2},
+}
+SPLIT_BASE = {"train": 0, "val": VAL_INDEX_BASE, "test": TEST_INDEX_BASE}
 
 ROBOT_RADIUS = 0.18
 WALL_THICKNESS = 0.1
@@ -195,16 +206,15 @@ def parse_scene_id(sid: str) -> tuple[str, int]:
 
 
 def split_of(index: int) -> str:
-    return "test" if index >= TEST_INDEX_BASE else "train"
+    return "test" if index >= TEST_INDEX_BASE else ("val" if index >= VAL_INDEX_BASE else "train")
 
 
 def default_scene_ids(split: str) -> list[str]:
-    """The default 16 train / 6 test scene ids, families interleaved (so that any prefix of a
-    round-robin over them covers every family)."""
-    if split not in ("train", "test"):
-        raise ValueError(f"unknown split {split!r}; use 'train' or 'test'")
-    counts = DEFAULT_TRAIN_COUNTS if split == "train" else DEFAULT_TEST_COUNTS
-    base = 0 if split == "train" else TEST_INDEX_BASE
+    """The default 16 train / 6 val / 6 test scene ids, families interleaved (so that any prefix of
+    a round-robin over them covers every family)."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; use one of {', '.join(SPLITS)}")
+    counts, base = DEFAULT_COUNTS[split], SPLIT_BASE[split]
     return [scene_id(f, base + i) for i in range(max(counts.values())) for f in FAMILIES if i < counts[f]]
 
 
@@ -340,9 +350,10 @@ def _texture(rng, split: str, textured: bool, color=None) -> TextureSpec:
     color = color if color is not None else random_color(rng)
     if not textured:
         return TextureSpec("plain", "plain", 0, 1, 1, color)
-    patterns = PATTERNS[split]
+    tex_set = "test" if split == "test" else "train"  # val scenes: train textures (module docstring)
+    patterns = PATTERNS[tex_set]
     pat = patterns[int(rng.integers(len(patterns)))]
-    return TextureSpec(split, pat, int(rng.integers(2**31)), TEXTURE_PX, TEXTURE_PX, color)
+    return TextureSpec(tex_set, pat, int(rng.integers(2**31)), TEXTURE_PX, TEXTURE_PX, color)
 
 
 def _place_furniture(rng, lab, cs, doors, split, boxes_out):

@@ -5,12 +5,23 @@ from lvs.scenes import FAMILIES, ROBOT_RADIUS, default_scene_ids, load_scene, ma
 
 
 def test_default_split_sizes_and_disjoint_ids():
-    train, test = default_scene_ids("train"), default_scene_ids("test")
-    assert len(train) == 16 and len(test) == 6
-    assert not set(train) & set(test)
-    assert {load_scene(s).family for s in test} == set(FAMILIES)
+    train, val, test = default_scene_ids("train"), default_scene_ids("val"), default_scene_ids("test")
+    assert len(train) == 16 and len(val) == 6 and len(test) == 6
+    assert not set(train) & set(test) and not set(val) & (set(train) | set(test))
+    assert {load_scene(s).family for s in test} == {load_scene(s).family for s in val} == set(FAMILIES)
     with pytest.raises(ValueError):
-        default_scene_ids("val")
+        default_scene_ids("validation")
+
+
+def test_val_scenes_have_their_own_layouts_and_the_train_textures():
+    """Val is held out in layout from both train and test; its surfaces draw from the train texture
+    set, so the test split's texture families stay unseen by anything chosen on val."""
+    split = {k: [load_scene(s) for s in default_scene_ids(k)] for k in ("train", "val", "test")}
+    hashes = {k: {s.layout_hash for s in v} for k, v in split.items()}
+    assert not hashes["val"] & (hashes["train"] | hashes["test"])
+    pat = lambda scenes: {b.texture.pattern for s in scenes for b in s.boxes if b.texture.pattern != "plain"}
+    assert pat(split["val"]) and pat(split["val"]) <= pat(split["train"]) and not pat(split["val"]) & pat(split["test"])
+    assert all(s.split == "val" for s in split["val"])
 
 
 def test_same_id_same_scene():

@@ -61,7 +61,7 @@ def preview(
 
 @app.command()
 def scenes(
-    split: Annotated[str, typer.Option(help="train or test.")] = "train",
+    split: Annotated[str, typer.Option(help="train, val or test.")] = "train",
 ) -> None:
     """List the default scenes of a split with their family, size and object counts."""
     from lvs.scenes import default_scene_ids, load_scene
@@ -109,7 +109,7 @@ def datagen(
     out: Annotated[
         Optional[Path], typer.Option(help="Dataset folder. Default: datasets/{split}-{resolution}.")
     ] = None,
-    split: Annotated[str, typer.Option(help="train or test: which scenes (disjoint sets) to use.")] = "train",
+    split: Annotated[str, typer.Option(help="train, val or test: which scenes (disjoint layouts; test also has unseen textures) to use. Val is for choosing checkpoints and settings; test is only scored.")] = "train",
     episodes: Annotated[int, typer.Option(help="Number of episodes to write.")] = 100,
     seed: Annotated[int, typer.Option(help="Seed: the same seed gives the same episodes for any --workers.")] = 0,
     resolution: Annotated[int, typer.Option(help="Image size in pixels: 64, 128 or 256.")] = 128,
@@ -228,6 +228,9 @@ _IBVS_DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
 _METHOD_HELP = (
     "Method, repeatable. oracle; ibvs (= ibvs-gt4-gtdepth); "
     + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
+    + ", each optionally followed by IBVS options @continuous (a continuous step instead of the nearest "
+    "action), @gainG, @stopPX2 (stop below this mean squared feature error, px^2 at 256x256), @marginPX "
+    "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
