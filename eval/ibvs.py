@@ -18,7 +18,7 @@ the authors' code does (GMU-vision-robotics/View-Invariant-Visual-Servoing-for-N
 3. **Execution.** ``(v_x, v_z, -omega_y)`` is a *virtual target pose* relative to the robot: ``v_z``
    ahead, ``v_x`` to the right, the heading turned by ``-omega_y``. The robot takes one step toward it
    with the goal-frame unicycle law (K_alpha 1, K_beta -0.3, ``v = min(0.5 rho, 0.1)``, omega clipped
-   to +-pi/4): snapped to the nearest of the 7 actions (0.1 m each; the default), or as a continuous
+   to +-pi/4 by the authors, +-pi/15 by default here): snapped to the nearest of the 7 actions (0.1 m each; the default), or as a continuous
    step of length ``v`` (``continuous``, for comparison).
 4. **Stopping.** IBVS stops (``STOP``) when the mean squared point error is below 25 px^2 at 256x256
    (scaled with the resolution) or when no feature matches; the authors also stop when the law's
@@ -52,8 +52,12 @@ GRID_MARGIN_PX, GRID_POINTS = 31, 7
 MIN_V = 0.02
 #: our defaults, chosen on the validation split (180 episodes of `lvs datagen --split val --seed 1`,
 #: README "IBVS"): a denser 49 x 49 grid 15 px in from the border and gain 0.15 (81.1% there, the
-#: authors' 7 x 7 grid, 31 px, gain 0.25: 65.6%); the stopping rule was left as theirs
-GAIN, DEFAULT_GRID, DEFAULT_MARGIN_PX = 0.15, 49, 15.0
+#: authors' 7 x 7 grid, 31 px, gain 0.25: 65.6%), and no stop on a short step toward the virtual
+#: target (``min_v`` 0: the same 81.1% with GT depth, 46.1% instead of 20.6% with noisy depth, where
+#: one near-zero depth shrinks the whole translation), and turns of at most 12 degrees per step
+#: (``max_turn`` pi/15, the gentlest turning action: 92.2% there, 81.1% at the authors' pi/4, whose
+#: hard turns swing the view off the goal's features); the image-error stopping rule is theirs
+GAIN, DEFAULT_GRID, DEFAULT_MARGIN_PX, DEFAULT_MIN_V, DEFAULT_MAX_TURN = 0.15, 49, 15.0, 0.0, math.pi / 15
 
 
 def interaction_matrix(uv: np.ndarray, Z: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -95,7 +99,8 @@ class IBVS:
 
     def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
-                 margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V):
+                 margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
+                 max_turn: float = DEFAULT_MAX_TURN):
         if features not in FEATURES:
             raise ValueError(f"unknown IBVS features {features!r}; use one of {', '.join(FEATURES)}")
         if depth not in DEPTHS:
@@ -104,6 +109,7 @@ class IBVS:
         self.gain = gain if gain is not None else (GAIN_NODEPTH if depth == "nodepth" else GAIN)
         self.stop_mse = stop_mse if stop_mse is not None else (STOP_MSE_NODEPTH_PX2 if depth == "nodepth" else STOP_MSE_PX2)
         self.continuous, self.margin_px, self.grid, self.min_v = continuous, margin_px, int(grid), min_v
+        self.max_turn = max_turn
         self.name = f"ibvs-{features}-{depth}"
         self.seed = seed
         self.dense_stride = dense_stride
@@ -167,9 +173,9 @@ class IBVS:
         if self.depth == "nodepth":  # omega only, from the rotation column; v = 0.1 m
             L = interaction_matrix(cur, np.ones(len(cur)), self.K)[:, 2:3]
             w_y = float(-self.gain * (np.linalg.pinv(L) @ (cur - goal).reshape(-1))[0])
-            return 0.1, float(np.clip(-w_y, -math.pi / 4, math.pi / 4))
+            return 0.1, float(np.clip(-w_y, -self.max_turn, self.max_turn))
         vx, vz, w_y = camera_velocity(cur, goal, self._depths(obs, cur), self.K, self.gain)
-        v, w = unicycle_command((0.0, 0.0, 0.0), virtual_target(vx, vz, w_y))
+        v, w = unicycle_command((0.0, 0.0, 0.0), virtual_target(vx, vz, w_y), max_turn=self.max_turn)
         return None if v < self.min_v else (v, w)
 
     def act(self, observation: dict, info: dict):

@@ -7,6 +7,7 @@ oracle steps, range class), so every method faces exactly the same starts and go
 from __future__ import annotations
 
 import csv
+import math
 import json
 import os
 import shutil
@@ -26,7 +27,7 @@ IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 
 
 IBVS_OPTIONS = ("@continuous, @gainG, @stopPX2 (mean squared error at 256x256), @marginPX (grid margin at 256x256), "
-                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres)")
+                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres), @turnDEG (largest turn per step)")
 
 
 def make_ibvs(method: str, seed: int = 0) -> IBVS:
@@ -51,6 +52,8 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
                 kw["grid"] = int(o[4:])
             elif o.startswith("minv"):
                 kw["min_v"] = float(o[4:])
+            elif o.startswith("turn"):
+                kw["max_turn"] = math.radians(float(o[4:]))
             else:
                 raise ValueError(o)
         except ValueError:

@@ -101,11 +101,12 @@ K_RHO, K_ALPHA, K_BETA = 0.5, 1.0, -0.3
 MAX_TURN = math.pi / 4
 
 
-def unicycle_command(pose, goal, k_alpha: float = K_ALPHA, k_beta: float = K_BETA) -> tuple[float, float]:
+def unicycle_command(pose, goal, k_alpha: float = K_ALPHA, k_beta: float = K_BETA,
+                     max_turn: float = MAX_TURN) -> tuple[float, float]:
     """``(v, omega)`` of the goal-frame law toward ``goal``: ``v = min(K_rho rho, STEP_FORWARD)`` and
-    ``omega = K_alpha alpha + K_beta beta`` clipped to +-pi/4, per step."""
+    ``omega = K_alpha alpha + K_beta beta`` clipped to +-``max_turn`` (pi/4), per step."""
     rho, alpha, beta = polar_errors(pose, goal)
-    return min(K_RHO * rho, STEP_FORWARD), float(np.clip(k_alpha * alpha + k_beta * beta, -MAX_TURN, MAX_TURN))
+    return min(K_RHO * rho, STEP_FORWARD), float(np.clip(k_alpha * alpha + k_beta * beta, -max_turn, max_turn))
 
 
 def d_pose(pose, goal) -> float:
