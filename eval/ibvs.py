@@ -88,8 +88,8 @@ def virtual_target(vx: float, vz: float, omega_y: float) -> tuple[float, float, 
 def grid_pixels(resolution: int, margin_px: float = GRID_MARGIN_PX, points: int = GRID_POINTS) -> np.ndarray:
     """The authors' feature grid - 7 x 7, ``margin_px`` in from the border, 32 px apart at 256x256 -
     scaled to ``resolution`` (``points`` per side for a denser one): ``(points^2, 2)`` integer pixel
-    positions (u, v)."""
-    g = np.floor(np.linspace(margin_px, 254 - margin_px, points) * resolution / 256.0).astype(int)
+    positions (u, v), each pixel once (a dense grid at a low resolution repeats pixels)."""
+    g = np.unique(np.floor(np.linspace(margin_px, 254 - margin_px, points) * resolution / 256.0).astype(int))
     u, v = np.meshgrid(g, g)
     return np.stack([u.ravel(), v.ravel()], 1)
 

@@ -196,7 +196,7 @@ def test_bad_inputs_one_line_exit_2_and_nothing_touched(tmp_path, train_ds):
     cases = [
         (["--out", tmp_path / "a", "--episodes", 0], "--episodes"),
         (["--out", tmp_path / "a", "--episodes", -3], "--episodes"),
-        (["--out", tmp_path / "a", "--split", "val"], "split"),
+        (["--out", tmp_path / "a", "--split", "validation"], "split"),
         (["--out", tmp_path / "a", "--resolution", 100], "resolution"),
         (["--out", train_ds, "--episodes", 4, "--resolution", RES, "--shard-size", 2], "--overwrite"),
     ]

@@ -67,7 +67,7 @@ def test_gt4_takes_the_four_largest_offsets_of_the_grid():
     u, v = grid_pixels(n).T
     cmap[v, u, 2] = 1
     cmap[v, u, 0] = np.arange(len(u))  # offsets grow along the grid
-    ibvs = IBVS("gt4", "gtdepth")
+    ibvs = IBVS("gt4", "gtdepth", grid=7, margin_px=31)  # the authors' grid
     cur, goal = ibvs.matches({"correspondence": cmap})
     assert len(cur) == 4 and sorted((goal - cur)[:, 0]) == [45, 46, 47, 48]
 

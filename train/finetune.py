@@ -50,8 +50,9 @@ def run(cfg: FinetuneConfig) -> Path:
     res, smooth = mcfg.resolution, mcfg.smooth
     init_net = load_model(cfg.init, what="--init") if cfg.init is not None else None
     val = load_episodes(cfg.val, cfg.eval_episodes, res, "--val") if cfg.val else None
-    if val is not None and val.split != "test":
-        print(f"lvs: warning: --val {cfg.val} is a {val.split} split; its success is not held-out", file=sys.stderr)
+    if val is not None and val.split != "val":
+        print(f"lvs: warning: --val {cfg.val} is a {val.split} split: best/ is chosen on it; "
+              "make a `lvs datagen --split val` dataset to choose on held-out val scenes", file=sys.stderr)
     resuming = prepare_run_dir(cfg.out, RUN_KIND, cfg.identity(), "finetune")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -112,7 +113,7 @@ def run(cfg: FinetuneConfig) -> Path:
 
     if val is not None and ck is None:
         r0 = run_eval()  # the starting policy (pretrained or random), before any update
-        print(f"lvs: before finetune: test success {r0['success_rate']:.1%} (short {r0['success_rate_short']:.1%}, "
+        print(f"lvs: before finetune: {val.split} success {r0['success_rate']:.1%} (short {r0['success_rate_short']:.1%}, "
               f"long {r0['success_rate_long']:.1%})", file=sys.stderr)
 
     # ------------------------------------------------------------------ experience

@@ -12,7 +12,7 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
     demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train and test datasets, a pretrained lvs policy, its DQN finetune, and an evaluation against the oracle and IBVS on the held-out episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
+    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), and an evaluation against the oracle and IBVS on the held-out test episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
@@ -27,7 +27,7 @@ def demo(
     for path in run_preview([scene_id(f, 0) for f in FAMILIES], out / "preview"):
         typer.echo(f"  {path}")
     sets = {}
-    for split, n in (("train", 60), ("test", 24)):
+    for split, n in (("train", 60), ("val", 24), ("test", 24)):
         typer.echo(f"[demo] datagen {split}: {n} episodes at 128x128")
         ds = sets[split] = out / f"{split}-128"
         if (ds / "meta" / "lvs.json").exists():
@@ -37,22 +37,22 @@ def demo(
         typer.echo(f"  {ds} (card: {ds / 'README.md'})")
     run_dir = out / "pretrain-lvs"
     typer.echo("[demo] pretrain lvs (perception module on the correspondence map), 400 steps")
-    run_pretrain(PretrainConfig(dataset=sets["train"], val=sets["test"], out=run_dir, steps=400,
+    run_pretrain(PretrainConfig(dataset=sets["train"], val=sets["val"], out=run_dir, steps=400,
                                 eval_every=100, checkpoint_every=100))
     val = [r for r in read_metrics(run_dir) if "val_accuracy" in r]
-    typer.echo(f"  held-out action accuracy {val[-1]['val_accuracy']:.1%}")
+    typer.echo(f"  action accuracy on the val scenes {val[-1]['val_accuracy']:.1%}")
     ft_dir = out / "finetune-lvs"
     typer.echo(f"[demo] finetune lvs online with DQN from the pretrained run, {demo_finetune_steps} updates")
-    run_finetune(FinetuneConfig(out=ft_dir, init=run_dir, steps=demo_finetune_steps, val=sets["test"],
+    run_finetune(FinetuneConfig(out=ft_dir, init=run_dir, steps=demo_finetune_steps, val=sets["val"],
                                 eval_every=max(demo_finetune_steps // 3, 1), checkpoint_every=max(demo_finetune_steps // 3, 1),
                                 learning_starts=500, buffer_size=10000))
     evs = [r for r in read_metrics(ft_dir) if "eval_success_rate" in r]
-    typer.echo(f"  test success {evs[0]['eval_success_rate']:.1%} before, {evs[-1]['eval_success_rate']:.1%} after "
+    typer.echo(f"  val success {evs[0]['eval_success_rate']:.1%} before, {evs[-1]['eval_success_rate']:.1%} after "
                f"(learning curve: {ft_dir / 'learning_curve.png'})")
     typer.echo("[demo] eval on the held-out test episodes")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", "ibvs-gt4-nodepth", str(run_dir), f"{run_dir}@smooth5", f"{run_dir}@dis",
-                                       str(ft_dir), f"{ft_dir}@smooth5"],
+                                       str(ft_dir), f"{ft_dir}/best", f"{ft_dir}@smooth5"],
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
