@@ -100,7 +100,7 @@ class IBVS:
     def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
-                 max_turn: float = DEFAULT_MAX_TURN):
+                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool = False):
         if features not in FEATURES:
             raise ValueError(f"unknown IBVS features {features!r}; use one of {', '.join(FEATURES)}")
         if depth not in DEPTHS:
@@ -109,7 +109,7 @@ class IBVS:
         self.gain = gain if gain is not None else (GAIN_NODEPTH if depth == "nodepth" else GAIN)
         self.stop_mse = stop_mse if stop_mse is not None else (STOP_MSE_NODEPTH_PX2 if depth == "nodepth" else STOP_MSE_PX2)
         self.continuous, self.margin_px, self.grid, self.min_v = continuous, margin_px, int(grid), min_v
-        self.max_turn = max_turn
+        self.max_turn, self.median_depth = max_turn, median_depth
         self.name = f"ibvs-{features}-{depth}"
         self.seed = seed
         self.dense_stride = dense_stride
@@ -159,6 +159,8 @@ class IBVS:
         z = obs["depth"][vi, ui].astype(float)
         if self.depth == "noisydepth":
             z = np.maximum(z + self.rng.normal(0.0, NOISY_DEPTH_SIGMA, len(z)), 0.1)
+        if self.median_depth:  # one depth for every feature: robust to a single bad reading
+            z = np.full(len(z), float(np.median(z)))
         return z
 
     # ------------------------------------------------------------------ control
