@@ -100,7 +100,7 @@ class IBVS:
     def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
-                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool = False):
+                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None):
         if features not in FEATURES:
             raise ValueError(f"unknown IBVS features {features!r}; use one of {', '.join(FEATURES)}")
         if depth not in DEPTHS:
@@ -109,7 +109,10 @@ class IBVS:
         self.gain = gain if gain is not None else (GAIN_NODEPTH if depth == "nodepth" else GAIN)
         self.stop_mse = stop_mse if stop_mse is not None else (STOP_MSE_NODEPTH_PX2 if depth == "nodepth" else STOP_MSE_PX2)
         self.continuous, self.margin_px, self.grid, self.min_v = continuous, margin_px, int(grid), min_v
-        self.max_turn, self.median_depth = max_turn, median_depth
+        # one median depth for all features: chosen on val for noisy depth only (81.1% vs. 45.0%
+        # per point; with GT depth per point is better, 92.2% vs. 79.4%)
+        self.max_turn = max_turn
+        self.median_depth = (depth == "noisydepth") if median_depth is None else median_depth
         self.name = f"ibvs-{features}-{depth}"
         self.seed = seed
         self.dense_stride = dense_stride

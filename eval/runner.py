@@ -27,7 +27,7 @@ IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 
 
 IBVS_OPTIONS = ("@continuous, @gainG, @stopPX2 (mean squared error at 256x256), @marginPX (grid margin at 256x256), "
-                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres), @turnDEG (largest turn per step), @mediandepth (the features' median depth for all)")
+                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres), @turnDEG (largest turn per step), @mediandepth / @pointdepth (the features' median depth for all, the default with noisy depth, or each its own)")
 
 
 def make_ibvs(method: str, seed: int = 0) -> IBVS:
@@ -42,8 +42,8 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
         try:
             if o == "continuous":
                 kw["continuous"] = True
-            elif o == "mediandepth":
-                kw["median_depth"] = True
+            elif o in ("mediandepth", "pointdepth"):
+                kw["median_depth"] = o == "mediandepth"
             elif o.startswith("gain"):
                 kw["gain"] = float(o[4:])
             elif o.startswith("stop"):

@@ -104,6 +104,8 @@ def test_ibvs_options_parse_and_bad_ones_are_user_errors():
     assert (c.continuous, c.gain, c.stop_mse, c.margin_px, c.grid) == (True, 0.5, 9.0, 15.0, 13)
     assert c.name == "ibvs-gt4-gtdepth@continuous@gain0.5@stop9@margin15@grid13"
     assert make_ibvs("ibvs").name == "ibvs" and make_ibvs("ibvs").features == "gt4"
+    assert make_ibvs("ibvs-gt4-noisydepth").median_depth and not make_ibvs("ibvs-gt4-noisydepth@pointdepth").median_depth
+    assert not make_ibvs("ibvs").median_depth and make_ibvs("ibvs@mediandepth").median_depth
     for bad in ("ibvs@blur2", "ibvs@gainx", "ibvs-gt5-gtdepth"):
         with pytest.raises(UserError):
             make_ibvs(bad)

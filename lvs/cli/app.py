@@ -230,7 +230,7 @@ _METHOD_HELP = (
     + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
     + ", each optionally followed by IBVS options @continuous (a continuous step instead of the nearest "
     "action), @gainG, @stopPX2 (stop below this mean squared feature error, px^2 at 256x256), @marginPX "
-    "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth (the features' median depth for every feature) (e.g. ibvs-gt4-gtdepth@continuous)"
+    "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
