@@ -18,7 +18,7 @@ from lvs.errors import UserError
 
 
 def _run_kind(run: Path, kinds: tuple[str, ...]) -> dict:
-    from train.configs import read_run_config
+    from train.rundir import read_run_config
 
     cfg = read_run_config(run, "run")
     if cfg.get("kind") not in kinds:

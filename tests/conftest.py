@@ -23,3 +23,12 @@ def tiny_datasets(tmp_path_factory):
     train = run(DatagenConfig(out=root / "train", split="train", episodes=6, seed=1, resolution=64, shard_size=3))
     test = run(DatagenConfig(out=root / "test", split="test", episodes=3, seed=1, resolution=64, shard_size=3))
     return train, test
+
+
+@pytest.fixture(scope="session")
+def tiny_val(tmp_path_factory):
+    """A small real val-split dataset (3 episodes at 64x64) for the choosing that --val does."""
+    from datagen.generate import DatagenConfig, run
+
+    return run(DatagenConfig(out=tmp_path_factory.mktemp("tinyval") / "val", split="val", episodes=3, seed=1,
+                             resolution=64, shard_size=3))

@@ -50,7 +50,7 @@ def test_replay_buffer_links_next_frames_per_stream_and_wraps():
     assert pairs == {(11, 12), (13, 14), (20, 21)}
 
 
-def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tmp_path):
+def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tiny_val, tmp_path):
     import torch
 
     from train.models import load_model
@@ -61,7 +61,7 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tmp_p
                                    checkpoint_every=6))
     out = tmp_path / "ft"
     args = [sys.executable, "-m", "lvs.cli.app", "finetune", "--init", str(init), "--out", str(out), "--steps", "300",
-            "--val", str(test), "--scene", "textured_0000", "--scene", "corridor_0000", "--batch-size", "32",
+            "--val", str(tiny_val), "--scene", "textured_0000", "--scene", "corridor_0000", "--batch-size", "32",
             "--learning-starts", "64", "--buffer-size", "2000", "--eval-every", "150", "--checkpoint-every", "50",
             "--no-compile", "--threads", "1"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -124,6 +124,9 @@ def test_finetune_bad_inputs(tiny_datasets, tmp_path):
 
     t128 = datagen(DatagenConfig(out=tmp_path / "t128", split="test", episodes=1, seed=0, resolution=128, shard_size=1))
     _one_line_exit2(_lvs("finetune", "--init", init, "--out", tmp_path / "h", "--val", t128), "resolution")
+    # nothing is chosen on the test split
+    line = _one_line_exit2(_lvs("finetune", "--init", init, "--out", tmp_path / "i", "--val", test), "test-split")
+    assert "--split val" in line and not (tmp_path / "i").exists()
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
@@ -134,12 +137,12 @@ def test_finetune_bad_inputs(tiny_datasets, tmp_path):
 @pytest.mark.slow
 def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
     """A weak pretrained policy (few supervised steps on a small train set) finetuned online: the
-    greedy policy's success on held-out test-split episodes rises."""
+    greedy policy's success on held-out val-split episodes rises."""
     from datagen.generate import DatagenConfig, run as datagen
     from train.pretrain import PretrainConfig, run as pretrain
 
     train = datagen(DatagenConfig(out=tmp_path / "train", split="train", episodes=30, seed=3, resolution=64, workers=2))
-    test = datagen(DatagenConfig(out=tmp_path / "test", split="test", episodes=30, seed=3, resolution=64, workers=2))
+    test = datagen(DatagenConfig(out=tmp_path / "val", split="val", episodes=30, seed=3, resolution=64, workers=2))
     init = pretrain(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "pre", steps=60, batch_size=64,
                                    checkpoint_every=60))
     out = tmp_path / "ft"
@@ -157,7 +160,7 @@ def _short_finetune(init, out, *extra):
                 *extra)
 
 
-def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets, tmp_path):
+def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets, tiny_val, tmp_path):
     """The Q-network reads the policy's own features: a --coords run's encoder gets its 5 channels."""
     from train.configs import ModelConfig
     from train.pretrain import PretrainConfig, run as pretrain
@@ -166,7 +169,7 @@ def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets
     init = pretrain(PretrainConfig(dataset=train, model=ModelConfig(coords=True, head_hidden=16), out=tmp_path / "pre",
                                    steps=4, batch_size=8, checkpoint_every=4))
     out = tmp_path / "ft"
-    r = _short_finetune(init, out, "--val", test, "--eval-every", "8")
+    r = _short_finetune(init, out, "--val", tiny_val, "--eval-every", "8")
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((out / "checkpoints" / "update-0000008" / "state.json").read_text())["updates"] == 8
     assert json.loads((out / "config.json").read_text())["model"]["coords"] is True
@@ -176,7 +179,7 @@ def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets
     assert json.loads((res / "results.json").read_text())["methods"]["ft"]["episodes"] == 3
 
 
-def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, tmp_path):
+def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, tiny_val, tmp_path):
     """`lvs eval` and the finetune's periodic evaluation both end an episode at the dataset's
     max_steps (here 3), not at the training episodes' --max-steps (50)."""
     import shutil
@@ -184,8 +187,8 @@ def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, 
     from train.pretrain import PretrainConfig, run as pretrain
 
     train, test = tiny_datasets
-    short = tmp_path / "test-3steps"
-    shutil.copytree(test, short)
+    short = tmp_path / "val-3steps"
+    shutil.copytree(tiny_val, short)
     meta = json.loads((short / "meta" / "lvs.json").read_text())
     meta["max_steps"] = 3
     (short / "meta" / "lvs.json").write_text(json.dumps(meta))

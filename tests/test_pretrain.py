@@ -49,9 +49,9 @@ def test_overfits_a_fixed_batch_and_reloads_bit_identical(tiny_datasets, tmp_pat
 
 
 @pytest.mark.parametrize("name", MODEL_NAMES)
-def test_pretrain_run_writes_the_run_directory(tiny_datasets, tmp_path, name):
-    train, test = tiny_datasets
-    out = run(PretrainConfig(dataset=train, val=test, model=name, out=tmp_path / name, steps=6, batch_size=16,
+def test_pretrain_run_writes_the_run_directory(tiny_datasets, tiny_val, tmp_path, name):
+    train, _ = tiny_datasets
+    out = run(PretrainConfig(dataset=train, val=tiny_val, model=name, out=tmp_path / name, steps=6, batch_size=16,
                              eval_every=3, checkpoint_every=3))
     assert (out / "model.safetensors").exists() and (out / "config.json").exists()
     lines = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
@@ -114,6 +114,9 @@ def test_bad_inputs(tiny_datasets, tmp_path):
     m["resolution"] = 256
     (other / "meta" / "lvs.json").write_text(json.dumps(m))
     _one_line_exit2(_lvs("pretrain", "--dataset", train, "--val", other, "--out", tmp_path / "r4"), "resolution")
+    # nothing is chosen on the test split
+    line = _one_line_exit2(_lvs("pretrain", "--dataset", train, "--val", test, "--out", tmp_path / "r6"), "test-split")
+    assert "--split val" in line and not (tmp_path / "r6").exists()
     # corrupt checkpoint
     out = tmp_path / "r5"
     r = _lvs("pretrain", "--dataset", train, "--out", out, "--steps", "4", "--batch-size", "8", "--checkpoint-every", "2")

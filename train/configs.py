@@ -108,17 +108,6 @@ class ModelConfig:
         return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
 
 
-def read_run_config(run: Path, what: str) -> dict:
-    """``config.json`` of a run folder, or a UserError naming ``what`` (the option) and the folder."""
-    run = Path(run)
-    if not run.exists():
-        raise UserError(f"{what} {run} does not exist; give an `lvs pretrain` (or `lvs finetune`) run directory")
-    try:
-        return json.loads((run / "config.json").read_text())
-    except (OSError, ValueError):
-        raise UserError(f"{what} {run} is not a run directory (no readable config.json); give an `lvs pretrain` run") from None
-
-
 def _identity(cfg, drop: tuple[str, ...]) -> dict:
     d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
     for k in drop:  # what a resumed run may change: its length, folder, device, evaluation
@@ -169,8 +158,11 @@ class PretrainConfig:
             raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
         _check_device(self.device)
         res = int(dataset_meta(self.dataset)["resolution"])
-        if self.val is not None and (vres := int(dataset_meta(self.val)["resolution"])) != res:
-            raise UserError(f"--val {self.val} is {vres}x{vres} but --dataset is {res}x{res}; use datasets of one resolution")
+        if self.val is not None:
+            vmeta = dataset_meta(self.val)
+            if (vres := int(vmeta["resolution"])) != res:
+                raise UserError(f"--val {self.val} is {vres}x{vres} but --dataset is {res}x{res}; use datasets of one resolution")
+            _not_test("--val", self.val, vmeta["split"])
         m = ModelConfig(name=self.model) if isinstance(self.model, str) else self.model
         self.model = ModelConfig.from_dict({**asdict(m), "resolution": res})
 
@@ -319,9 +311,12 @@ class FinetuneConfig:
         if self.val is not None:
             from lvs.dataset import load_episodes
 
-            load_episodes(self.val, resolution=self.model_config.resolution, what="--val")  # checks it now
+            vset = load_episodes(self.val, resolution=self.model_config.resolution, what="--val")  # checks it now
+            _not_test("--val", self.val, vset.split)
 
     def _init_model_config(self) -> ModelConfig:
+        from train.rundir import read_run_config
+
         rc = read_run_config(self.init, "--init")
         if rc.get("kind") not in (PRETRAIN_KIND, FINETUNE_KIND) or "model" not in rc:
             raise UserError(f"--init {self.init} is a {rc.get('kind', 'unknown')!r} directory, not an lvs pretrain or finetune run")
@@ -336,6 +331,13 @@ class FinetuneConfig:
     def identity(self) -> dict:
         return _identity(self, ("steps", "out", "device", "workers", "threads", "eval_every", "checkpoint_every",
                                 "eval_episodes", "compile"))
+
+
+def _not_test(option: str, root: Path, split: str) -> None:
+    """Nothing is chosen on the test split: it is only ever scored, by `lvs eval`."""
+    if split == "test":
+        raise UserError(f"{option} {root} is a test-split dataset, which is only scored by `lvs eval`; "
+                        f"choose on a validation split: `lvs datagen --split val --out DIR`, then {option} DIR")
 
 
 def _check_device(device: str) -> None:

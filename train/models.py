@@ -120,7 +120,7 @@ def load_model(run_dir: Path, device: str = "cpu", what: str = "run") -> ServoNe
     """The model of a run folder (``config.json`` + ``model.safetensors``), in eval mode. A folder
     that is not a run, or a missing or corrupt weights file, is a UserError naming it."""
     from lvs.errors import UserError
-    from train.configs import read_run_config
+    from train.rundir import read_run_config
     from train.rundir import read_tensors
 
     run_dir = Path(run_dir)

@@ -69,6 +69,17 @@ def load_optimizer(optimizer, path: Path) -> None:
     optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 
+def read_run_config(run: Path, what: str) -> dict:
+    """``config.json`` of a run folder, or a UserError naming ``what`` (the option) and the folder."""
+    run = Path(run)
+    if not run.exists():
+        raise UserError(f"{what} {run} does not exist; give an `lvs pretrain` (or `lvs finetune`) run directory")
+    try:
+        return json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
+        raise UserError(f"{what} {run} is not a run directory (no readable config.json); give an `lvs pretrain` run") from None
+
+
 def prepare_run_dir(run: Path, kind: str, identity: dict, label: str) -> bool:
     """Create the run folder, or check that it holds a run of ``kind`` with the same ``identity``
     (the options that define the run). Returns True when resuming. Never touches other files."""
