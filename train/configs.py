@@ -132,7 +132,7 @@ class PretrainConfig:
     lr_schedule: str = "cosine"
     """cosine (decay to 0 over --steps) or constant."""
     val: Path | None = None
-    """Held-out dataset for validation accuracy."""
+    """A val-split dataset (`lvs datagen --split val`) for validation accuracy; a test split is refused."""
     device: str = "cpu"
     """cpu or cuda."""
     seed: int = 0
@@ -229,7 +229,7 @@ class FinetuneConfig:
     """Dueling Q = V(s) + A(s, a) - mean A: a new state-value stream beside the (pretrained) action head."""
     # --- evaluation and checkpoints
     val: Path | None = None
-    """Dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/."""
+    """A val-split dataset whose episodes are evaluated every --eval-every updates (success, SPL); picks best/."""
     eval_every: int = 1000
     """Updates between evaluations on --val."""
     eval_episodes: int | None = None
