@@ -8,7 +8,7 @@ import numpy as np
 
 
 def plot_learning_curve(run: Path) -> Path | None:
-    """``learning_curve.png``: test success and SPL against updates, and the training episodes'
+    """``learning_curve.png``: --val success and SPL against updates, and the training episodes'
     success (moving average) against updates."""
     from train.rundir import read_metrics
 
@@ -43,10 +43,10 @@ def plot_learning_curve(run: Path) -> Path | None:
         ax2.axis("off")
     if ev:
         u = [r["updates"] for r in ev]
-        ax.plot(u, [r["eval_success_rate"] for r in ev], "o-", label="test success (greedy)")
-        ax.plot(u, [r["eval_success_rate_short"] for r in ev], "^--", ms=4, lw=1, label="test short")
-        ax.plot(u, [r["eval_success_rate_long"] for r in ev], "v--", ms=4, lw=1, label="test long")
-        ax.plot(u, [r["eval_spl"] for r in ev], "s:", ms=4, lw=1, label="test SPL")
+        ax.plot(u, [r["eval_success_rate"] for r in ev], "o-", label="--val success (greedy)")
+        ax.plot(u, [r["eval_success_rate_short"] for r in ev], "^--", ms=4, lw=1, label="--val short")
+        ax.plot(u, [r["eval_success_rate_long"] for r in ev], "v--", ms=4, lw=1, label="--val long")
+        ax.plot(u, [r["eval_spl"] for r in ev], "s:", ms=4, lw=1, label="--val SPL")
     ax.set_xlabel("DQN updates")
     ax.set_ylabel("rate")
     ax.set_ylim(0, 1.02)

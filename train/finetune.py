@@ -177,7 +177,7 @@ def run(cfg: FinetuneConfig) -> Path:
                 bar.set_postfix(loss=f"{loss:.4f}", q=f"{q_mean:.3f}", eps=f"{eps:.2f}")
             if val is not None and (u % cfg.eval_every == 0 or u == cfg.steps):
                 r = run_eval()
-                bar.set_postfix(test=f"{r['success_rate']:.1%}")
+                bar.set_postfix(val=f"{r['success_rate']:.1%}")
                 if r["success_rate"] > state["best_success"]:
                     state["best_success"] = r["success_rate"]
                     save_model(net, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": r["success_rate"]})
