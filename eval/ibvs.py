@@ -45,11 +45,11 @@ FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")
 DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
 CONST_DEPTH = 4.0
 NOISY_DEPTH_SIGMA = 0.5
-#: the authors' settings, at 256x256 where they are in pixels
-AUTHORS_GAIN, GAIN_NODEPTH = 0.25, 0.5
+#: the authors' settings, at 256x256 where they are in pixels (their gain 0.25, their stop on a
+#: unicycle step below 0.02 m and their +-pi/4 turns: ``ibvs@grid7@margin31@gain0.25@minv0.02@turn45``)
+GAIN_NODEPTH = 0.5
 STOP_MSE_PX2, STOP_MSE_NODEPTH_PX2 = 25.0, 500.0
 GRID_MARGIN_PX, GRID_POINTS = 31, 7
-MIN_V = 0.02
 #: our defaults, chosen on the validation split (180 episodes of `lvs datagen --split val --seed 1`,
 #: README "IBVS"): a denser 49 x 49 grid 15 px in from the border and gain 0.15 (81.1% there, the
 #: authors' 7 x 7 grid, 31 px, gain 0.25: 65.6%), and no stop on a short step toward the virtual
@@ -109,9 +109,9 @@ class IBVS:
         self.gain = gain if gain is not None else (GAIN_NODEPTH if depth == "nodepth" else GAIN)
         self.stop_mse = stop_mse if stop_mse is not None else (STOP_MSE_NODEPTH_PX2 if depth == "nodepth" else STOP_MSE_PX2)
         self.continuous, self.margin_px, self.grid, self.min_v = continuous, margin_px, int(grid), min_v
+        self.max_turn = max_turn
         # one median depth for all features: chosen on val for noisy depth only (81.1% vs. 45.0%
         # per point; with GT depth per point is better, 92.2% vs. 79.4%)
-        self.max_turn = max_turn
         self.median_depth = (depth == "noisydepth") if median_depth is None else median_depth
         self.name = f"ibvs-{features}-{depth}"
         self.seed = seed

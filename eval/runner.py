@@ -60,6 +60,12 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
                 raise ValueError(o)
         except ValueError:
             raise UserError(f"unknown IBVS option @{o} in {method!r}; use {IBVS_OPTIONS}") from None
+    bad = [k for k, ok in (("grid", kw.get("grid", 2) >= 2), ("margin", 0 <= kw.get("margin_px", 0) < 127),
+                           ("gain", kw.get("gain", 1) > 0), ("stop", kw.get("stop_mse", 0) >= 0),
+                           ("minv", kw.get("min_v", 0) >= 0), ("turn", 0 < kw.get("max_turn", 0.1) <= math.pi / 4)) if not ok]
+    if bad:
+        raise UserError(f"IBVS option @{bad[0]} out of range in {method!r}: need @grid >= 2, 0 <= @margin < 127, "
+                        "@gain > 0, @stop >= 0, @minv >= 0, 0 < @turn <= 45")
     ctrl = IBVS(parts[1], parts[2], seed=seed, **kw)
     ctrl.name = method
     return ctrl
@@ -131,7 +137,7 @@ def run(cfg: EvalConfig) -> dict:
     eset = load_episodes(cfg.dataset, cfg.episodes)
     res, episodes = eset.resolution, eset.episodes
     if eset.split != "test":
-        print(f"lvs: warning: {cfg.dataset} is a {eset.split} split; scores on training scenes are not held-out", file=sys.stderr)
+        print(f"lvs: warning: {cfg.dataset} is a {eset.split} split, not the test split: its scores are not the held-out benchmark", file=sys.stderr)
     controllers = [make_controller(m, res, cfg.seed) for m in cfg.methods]  # validate all before any work
     names = []
     for m, c in zip(cfg.methods, controllers):

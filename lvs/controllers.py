@@ -1,7 +1,7 @@
 """The Controller protocol and the oracle (expert).
 
 Every controller - the oracle, IBVS, the pretrained networks and the DQN - has ``reset(episode)``,
-``act(observation, info) -> action index`` and ``explain() -> Explanation``: what it based its last
+``act(observation, info)`` (an action index, ``STOP``, or a continuous ``Motion``) and ``explain() -> Explanation``: what it based its last
 action on (its 7 per-action values and, for controllers that read one, the correspondence map it
 saw), which datagen stores and the Figure-1 videos draw. The oracle sees the true poses in ``info``;
 learned controllers look only at ``observation``.
@@ -9,7 +9,6 @@ learned controllers look only at ``observation``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Protocol
 

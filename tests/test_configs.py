@@ -50,5 +50,7 @@ def test_bad_values_name_the_option():
         ModelConfig(name="siamese", coords=True)
     with pytest.raises(UserError, match="--eps-end"):
         FinetuneConfig(out="x", model="lvs", eps_start=0.01, eps_end=0.5)
+    with pytest.raises(UserError, match="--threads must be positive"):
+        FinetuneConfig(out="x", model="lvs", threads=0)
     with pytest.raises(UserError, match="--scene"):
         FinetuneConfig(out="x", model="lvs", scenes=["nowhere_0001"])

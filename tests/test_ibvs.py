@@ -106,6 +106,6 @@ def test_ibvs_options_parse_and_bad_ones_are_user_errors():
     assert make_ibvs("ibvs").name == "ibvs" and make_ibvs("ibvs").features == "gt4"
     assert make_ibvs("ibvs-gt4-noisydepth").median_depth and not make_ibvs("ibvs-gt4-noisydepth@pointdepth").median_depth
     assert not make_ibvs("ibvs").median_depth and make_ibvs("ibvs@mediandepth").median_depth
-    for bad in ("ibvs@blur2", "ibvs@gainx", "ibvs-gt5-gtdepth"):
+    for bad in ("ibvs@blur2", "ibvs@gainx", "ibvs-gt5-gtdepth", "ibvs@grid1", "ibvs@gain-1", "ibvs@turn90", "ibvs@margin200"):
         with pytest.raises(UserError):
             make_ibvs(bad)

@@ -62,7 +62,8 @@ def bench_pretrain(dataset=None, batch: int = 128, reps: int = 3) -> dict:
         res = data.resolution
         out["loader"] = {}
         for name in MODEL_NAMES:
-            consume = batch / (out["step_ms"].get(f"{name}_{res}", _step_ms(name, res, batch, reps)) / 1e3)
+            ms = out["step_ms"].get(f"{name}_{res}")
+            consume = batch / ((ms if ms is not None else _step_ms(name, res, batch, reps)) / 1e3)
             load = _loader_samples_per_s(data, name, batch, 2.0)
             out["loader"][name] = {
                 "loader_samples_per_s": round(load, 1),

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import ast
 import inspect
-import json
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
@@ -110,7 +109,7 @@ class ModelConfig:
 
 def _identity(cfg, drop: tuple[str, ...]) -> dict:
     d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-    for k in drop:  # what a resumed run may change: its length, folder, device, evaluation
+    for k in drop:  # what a resumed run may change (its length, its folder, how it runs)
         d.pop(k)
     return d
 
@@ -287,8 +286,9 @@ class FinetuneConfig:
             raise UserError("need 0 <= --eps-end <= --eps-start <= 1 and --eps-decay > 0")
         if not 0 <= self.workers <= 16:
             raise UserError(f"--workers must be 0 (env in the learner's process) to 16 env worker processes, got {self.workers}")
-        if self.eval_episodes is not None and self.eval_episodes <= 0:
-            raise UserError(f"--eval-episodes must be positive, got {self.eval_episodes}")
+        for name in ("eval_episodes", "threads"):
+            if getattr(self, name) is not None and getattr(self, name) <= 0:
+                raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         _check_device(self.device)
         if self.scenes:
             from lvs.scenes import load_scene
