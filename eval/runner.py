@@ -146,9 +146,9 @@ def run(cfg: EvalConfig) -> dict:
     _check_out(cfg)
     env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
-               "resolution": res, "episodes": len(episodes)}
+               "dataset_id": _dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
     rows, records_by, videos = [], {}, {}
-    for name, ctrl in zip(names, controllers):
+    for method, name, ctrl in zip(cfg.methods, names, controllers):
         recs = []
         t0 = time.perf_counter()
         recorder = None
@@ -174,6 +174,7 @@ def run(cfg: EvalConfig) -> dict:
         if isinstance(ctrl, PolicyController):
             summary["model"] = ctrl.cfg.name
         summary["seconds"] = round(time.perf_counter() - t0, 1)
+        summary["method"] = method
         results["methods"][name] = summary
         records_by[name] = recs
         if recorder is not None:
@@ -205,6 +206,14 @@ def run(cfg: EvalConfig) -> dict:
     (cfg.out / "results.md").write_text(md)
     _plots(cfg.out, results, records_by, episodes)
     return results
+
+
+def _dataset_id(root: Path) -> str:
+    """What identifies a dataset's episodes: its ``meta/lvs.json`` (split, seed, scenes, counts)."""
+    import hashlib
+
+    p = Path(root) / "meta" / "lvs.json"
+    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else ""
 
 
 def markdown_table(results: dict) -> str:

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from lvs.errors import UserError
@@ -93,6 +94,34 @@ def _reward_of(method: str) -> tuple[str, str] | None:
 
 def _pct(x) -> str:
     return "–" if x != x else f"{100 * x:.1f}"
+
+
+def paper_reference(suite: str | None, method: str | None, summary: dict | None) -> tuple[list[str], list[str]]:
+    """The paper's columns for ``suite`` and their values for one method (``method`` None: the
+    columns only): Table I short / long by input, Table II overall by reward, Table III by family,
+    the noise figure by corruption."""
+    cols = {"table1": ["short", "long"], "table2": ["overall"], "table3": ["textured", "non-textured", "corridor"],
+            "noise": ["success"]}.get(suite or "", [])
+    if method is None:
+        return cols, []
+    blank = ["–"] * len(cols)
+    if suite == "table1":
+        key = (summary or {}).get("model", "") + ("@smooth5" if "@smooth" in method else "")
+        return cols, [str(v) for v in PAPER_TABLE1.get(key, blank)]
+    if suite == "table2":
+        return cols, [str(PAPER_TABLE2.get(_reward_of(method), "–"))]
+    if suite == "table3":
+        ref = PAPER_TABLE3.get(method) or (PAPER_TABLE3["lvs"] if (summary or {}).get("model") == "lvs" else None)
+        return cols, [str(v) for v in ref[1]] if ref else blank
+    if suite == "noise":
+        m = re.search(r"@sigma(\d+)", method)
+        c = re.search(r"@coverage([0-9.]+)", method)
+        if m and int(m.group(1)) in NOISE_SIGMAS:
+            return cols, [str(PAPER_SIGMA[NOISE_SIGMAS.index(int(m.group(1)))])]
+        if c and float(c.group(1)) in NOISE_COVERAGES:
+            return cols, [str(PAPER_COVERAGE[NOISE_COVERAGES.index(float(c.group(1)))])]
+        return cols, [str(PAPER_SIGMA[0])] if "@smooth5" in method else blank
+    return cols, blank
 
 
 def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:

@@ -133,7 +133,16 @@ def reward_progress(d_prev: float, d_now: float, d_init: float) -> float:
     return max(0.0, 1.0 - min(d_now, d_init) / d_init)
 
 
-REWARDS = {"dist-minimize": reward_dist_minimize, "progress": reward_progress}
+def reward_dist_delta(d_prev: float, d_now: float, d_init: float) -> float:
+    """DistMinimize without its ``max(0, .)``: ``min(d_prev/d_init, 1) - min(d_now/d_init, 1)``.
+    Moving away costs what moving closer paid, so the rewards of any path telescope to
+    ``1 - min(d_end/d_init, 1)``: an approach-retreat cycle earns nothing (undiscounted)."""
+    if d_init <= 0:
+        return 0.0
+    return min(d_prev / d_init, 1.0) - min(d_now / d_init, 1.0)
+
+
+REWARDS = {"dist-minimize": reward_dist_minimize, "dist-delta": reward_dist_delta, "progress": reward_progress}
 
 
 def position_error(pose, goal) -> float:

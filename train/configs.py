@@ -184,7 +184,7 @@ class FinetuneConfig:
     """Image size from scratch (64, 128, 256); with --init it must match the run."""
     # --- the task
     reward: str = "dist-minimize"
-    """dist-minimize (the paper's) or progress (Sadeghi's)."""
+    """dist-minimize (the paper's), dist-delta (the same without max(0, .): retreating costs) or progress (Sadeghi's)."""
     distance: str = "polar"
     """Distance the reward uses: polar (d_polar) or pose (LaValle)."""
     success_bonus: float = 0.0
@@ -212,6 +212,8 @@ class FinetuneConfig:
     """Double DQN targets (online net picks a', target net scores it)."""
     grad_clip: float = 1.0
     """Gradients clamped to +- this value (the authors)."""
+    oracle_margin: float = 0.0
+    """DQfD large-margin loss toward the expert's action at visited states (DAgger labels); 0 = off."""
     # --- exploration
     eps_start: float | None = None
     """Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init."""
@@ -278,8 +280,8 @@ class FinetuneConfig:
             raise UserError(f"--learning-starts ({self.learning_starts}) must be at least --batch-size ({self.batch_size})")
         if self.buffer_size < self.learning_starts:
             raise UserError(f"--buffer-size ({self.buffer_size}) must hold --learning-starts ({self.learning_starts}) transitions")
-        if not (self.lr > 0 and 0 < self.gamma < 1 and 0 < self.tau <= 1 and self.grad_clip > 0):
-            raise UserError("need --lr > 0, 0 < --gamma < 1, 0 < --tau <= 1 and --grad-clip > 0")
+        if not (self.lr > 0 and 0 < self.gamma < 1 and 0 < self.tau <= 1 and self.grad_clip > 0 <= self.oracle_margin):
+            raise UserError("need --lr > 0, 0 < --gamma < 1, 0 < --tau <= 1, --grad-clip > 0 and --oracle-margin >= 0")
         if self.eps_start is None:
             self.eps_start = 0.9 if self.init is None else 0.3
         if not (0 <= self.eps_end <= self.eps_start <= 1 and self.eps_decay > 0):

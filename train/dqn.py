@@ -46,9 +46,13 @@ def td_update(q, q_target, optimizer, batch, cfg) -> tuple[float, float]:
         not_done = 1.0 - torch.from_numpy(term.astype(np.float32)).to(dev)
         target = torch.from_numpy(rew).to(dev) + cfg.gamma * not_done * q_next
     # Q(s, a) of the actions taken, in train mode (BatchNorm batch statistics)
-    q_sa = q_values(q, cur, dev).gather(1, torch.from_numpy(act).to(dev)[:, None]).squeeze(1)
+    q_all = q_values(q, cur, dev)
+    q_sa = q_all.gather(1, torch.from_numpy(act).to(dev)[:, None]).squeeze(1)
     # Huber loss (less sensitive to outliers than the squared error)
     loss = Fn.smooth_l1_loss(q_sa, target)
+    if cfg.oracle_margin > 0:
+        loss = loss + oracle_margin_loss(q_all, torch.from_numpy(cur["oracle_action"].astype(np.int64)).to(dev),
+                                         cfg.oracle_margin)
     loss_v = float(loss.detach())
     if not math.isfinite(loss_v):
         return loss_v, float("nan")
@@ -58,6 +62,14 @@ def td_update(q, q_target, optimizer, batch, cfg) -> tuple[float, float]:
     torch.nn.utils.clip_grad_value_(q.trainable(), cfg.grad_clip)
     optimizer.step()
     return loss_v, float(q_sa.detach().mean())
+
+
+def oracle_margin_loss(q_all: torch.Tensor, oracle: torch.Tensor, margin: float) -> torch.Tensor:
+    """DQfD's large-margin loss (Hester et al. 2018) with the expert's action at the states the
+    policy itself visits (DAgger's labels): ``mean(max_a [Q(s, a) + margin [a != a_E]] - Q(s, a_E))``.
+    It is 0 where the expert's action already leads by ``margin``; there TD alone ranks the actions."""
+    m = torch.full_like(q_all, margin).scatter_(1, oracle[:, None], 0.0)
+    return ((q_all + m).max(1).values - q_all.gather(1, oracle[:, None]).squeeze(1)).mean()
 
 
 def hard_update(q_target, q) -> None:

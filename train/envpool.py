@@ -29,23 +29,31 @@ def env_kwargs(cfg, resolution: int) -> dict:
 class EnvRunner:
     """The training env and the observation -> stored-arrays step, in this process."""
 
-    def __init__(self, env_kwargs: dict, model_cfg, smooth: int, seed: int):
+    def __init__(self, env_kwargs: dict, model_cfg, smooth: int, seed: int, oracle_labels: bool = False):
+        from lvs.controllers import Oracle
         from lvs.env import ServoNavEnv
         from lvs.sources import CorrespondenceSource
 
         self.env = ServoNavEnv(**env_kwargs)
         self.cfg, self.seed = model_cfg, seed
         self.source = CorrespondenceSource(smooth=smooth)
+        # the expert's action at every stored frame (the finetune's --oracle-weight loss)
+        self.oracle = Oracle() if oracle_labels else None
 
     def _arrays(self, obs: dict) -> dict:
         from train.inputs import observation_inputs
 
         cmap = self.source.apply(obs, None) if "correspondence" in self.cfg.inputs else None
-        return observation_inputs(obs, self.cfg, cmap)
+        out = observation_inputs(obs, self.cfg, cmap)
+        if self.oracle is not None:
+            out["oracle_action"] = np.int16(self.oracle.act(obs, {"pose": self.env.pose, "goal": self.env.goal}))
+        return out
 
     def reset(self, episode_index: int):
         rng = np.random.default_rng([self.seed, 7, episode_index])
         obs, info = self.env.reset(options={"episode": self.env.sample_episode(rng)})
+        if self.oracle is not None:
+            self.oracle.reset(self.env.episode)
         return self._arrays(obs), {k: info[k] for k in INFO_KEYS}
 
     def step(self, action: int):

@@ -10,7 +10,8 @@ perception module (``--init RUN``) or from scratch (``--model lvs``). ``run`` re
    own step limit), ``best/``, ``learning_curve.png``; checkpoints every ``checkpoint_every``.
 
 Run folder (CONTRACTS §4, ``train.rundir``): ``config.json``, ``model.safetensors`` (the last policy),
-``qnet.safetensors`` (the whole Q-network: dueling stream and output map included), ``best/``,
+``qnet.safetensors`` (the whole Q-network: dueling stream and output map included), ``best/`` (the
+best on --val, the starting policy included), ``evals/update-N/`` (each evaluated policy),
 ``metrics.jsonl``, ``tb/``, ``checkpoints/update-N/`` and ``learning_curve.png``. The replay buffer
 is not checkpointed (5 GB at the default size): a resumed run refills it with ``learning_starts``
 fresh transitions, then continues its update, episode and epsilon counters.
@@ -58,7 +59,7 @@ def run(cfg: FinetuneConfig) -> Path:
         torch.set_num_threads(cfg.threads)
     run_dir = cfg.out
     full_cfg = {"kind": RUN_KIND, "identity": cfg.identity(), "steps": cfg.steps, "init": str(cfg.init) if cfg.init else None,
-                "argv": sys.argv}
+                "val_split": val.split if val is not None else None, "argv": sys.argv}
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": mcfg.to_dict()})
 
     # ------------------------------------------------------------------ networks
@@ -111,14 +112,27 @@ def run(cfg: FinetuneConfig) -> Path:
         log({"updates": state["updates"], "env_steps": state["env_steps"], **{f"eval_{k}": v for k, v in r.items()}})
         return r
 
+    def keep_evaluated(r: dict, u: int) -> None:
+        """Every evaluated policy under ``evals/update-N/`` (for test curves by ``lvs eval``); the
+        best on --val so far (the starting policy included) as ``best/``."""
+        meta = {**full_cfg, "evaluated_updates": u, "val_success": r["success_rate"]}
+        save_model(net, run_dir / "evals" / f"update-{u:07d}", meta)
+        if r["success_rate"] > state["best_success"]:
+            state["best_success"] = r["success_rate"]
+            save_model(net, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": r["success_rate"]})
+
     if val is not None and ck is None:
         r0 = run_eval()  # the starting policy (pretrained or random), before any update
+        keep_evaluated(r0, 0)
         print(f"lvs: before finetune: {val.split} success {r0['success_rate']:.1%} (short {r0['success_rate_short']:.1%}, "
               f"long {r0['success_rate_long']:.1%})", file=sys.stderr)
 
     # ------------------------------------------------------------------ experience
-    envs = make_envs(cfg.workers, env_kwargs(cfg, res), mcfg, smooth, cfg.seed)
-    buf = ReplayBuffer(cfg.buffer_size, online_shapes(mcfg), streams=len(envs))
+    envs = make_envs(cfg.workers, env_kwargs(cfg, res), mcfg, smooth, cfg.seed, cfg.oracle_margin > 0)
+    shapes = online_shapes(mcfg)
+    if cfg.oracle_margin > 0:
+        shapes["oracle_action"] = ((), np.int16)
+    buf = ReplayBuffer(cfg.buffer_size, shapes, streams=len(envs))
 
     def act(arrays: dict) -> int:  # greedy, with the online net's running statistics
         q.eval()
@@ -178,9 +192,7 @@ def run(cfg: FinetuneConfig) -> Path:
             if val is not None and (u % cfg.eval_every == 0 or u == cfg.steps):
                 r = run_eval()
                 bar.set_postfix(val=f"{r['success_rate']:.1%}")
-                if r["success_rate"] > state["best_success"]:
-                    state["best_success"] = r["success_rate"]
-                    save_model(net, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": r["success_rate"]})
+                keep_evaluated(r, u)
                 plot_learning_curve(run_dir)
             if u % cfg.checkpoint_every == 0 or u == cfg.steps:
                 checkpoints.save(u, net, opt, dict(state), full_cfg,

@@ -197,6 +197,7 @@ def finetune(
     freeze_encoder: Annotated[bool, typer.Option("--freeze-encoder", help=doc(FT, "freeze_encoder"))] = FT.freeze_encoder,
     calibrate_head: Annotated[bool, typer.Option(help=doc(FT, "calibrate_head"))] = FT.calibrate_head,
     dueling: Annotated[bool, typer.Option(help=doc(FT, "dueling"))] = FT.dueling,
+    oracle_margin: Annotated[float, typer.Option(help=doc(FT, "oracle_margin"))] = FT.oracle_margin,
     smooth: Annotated[Optional[int], typer.Option(help=doc(FT, "smooth"))] = None,
     eval_every: Annotated[int, typer.Option(help=doc(FT, "eval_every"))] = FT.eval_every,
     eval_episodes: Annotated[Optional[int], typer.Option(help=doc(FT, "eval_episodes"))] = None,
@@ -215,7 +216,7 @@ def finetune(
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
         eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth,
-        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
+        oracle_margin=oracle_margin, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
         workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )
     from train.finetune import run
@@ -260,7 +261,7 @@ def evaluate(
     typer.echo((out / "results.md").read_text(), nl=False)
 
 
-report_app = typer.Typer(help="Summaries of run folders: held-out accuracy of pretrain runs, the learning curves of finetune runs.",
+report_app = typer.Typer(help="Summaries of run folders: held-out accuracy of pretrain runs, the learning curves of finetune runs, and the results page (`lvs report page`).",
                          no_args_is_help=True)
 app.add_typer(report_app, name="report")
 
@@ -284,6 +285,18 @@ def report_finetune(
     from eval.report import finetune_report
 
     typer.echo(finetune_report(list(runs)), nl=False)
+
+
+@report_app.command(name="page")
+def report_page(
+    paths: Annotated[list[Path], typer.Argument(help="Run folders (lvs pretrain / finetune) and `lvs eval` results folders, all scored on one test dataset.")],
+    out: Annotated[Path, typer.Option(help="Folder to write README.md, index.html and assets/ into.")] = Path("report"),
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an earlier report in --out.")] = False,
+) -> None:
+    """The results page: every evaluation's table with the paper beside ours, runs that differ only in --seed grouped (mean, spread, each seed's Wilson interval), learning curves, plots and videos. Open OUT/index.html in a browser."""
+    from eval.page import write
+
+    typer.echo(str(write(list(paths), out, overwrite) / "index.html"))
 
 
 def _user(fn, *args, **kwargs):

@@ -1,0 +1,343 @@
+"""``lvs report page``: one results page from run folders and ``lvs eval`` results folders.
+
+It writes ``OUT/README.md`` and a static ``OUT/index.html`` (open the file; no server), with the
+pictures and videos copied under ``OUT/assets/``:
+
+- for every evaluation folder, its table with the paper's numbers beside ours (``eval.suites``),
+  methods that differ only in their training ``--seed`` grouped into one row: the mean success, the
+  spread across seeds and each seed's rate with its 95% Wilson interval; then its plots and videos;
+- the training runs: what chose their checkpoints (the ``--val`` split) and their learning curves,
+  with the test success of the evaluated snapshots (``evals/update-N/``) where an evaluation holds them.
+
+Every input is checked before anything is written: a folder that is neither a run nor an evaluation,
+or evaluations of different test datasets, stop with one line (exit 2).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import os
+import re
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lvs.errors import UserError
+
+RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
+
+
+@dataclass
+class Group:
+    """The rows of one evaluation that are one method up to the training seed."""
+
+    label: str
+    method: str  # the first seed's method string
+    seeds: list = field(default_factory=list)
+    summaries: list = field(default_factory=list)
+
+
+def classify(paths: list[Path]) -> tuple[list[tuple[Path, dict]], list[tuple[Path, dict]]]:
+    """(runs, evaluations): each path's config.json or results.json; a UserError for anything else."""
+    runs, evals = [], []
+    for p in map(Path, paths):
+        if (p / "results.json").is_file():
+            try:
+                evals.append((p, json.loads((p / "results.json").read_text())))
+            except ValueError:
+                raise UserError(f"{p}/results.json is not valid JSON; rerun `lvs eval --out {p} --overwrite`") from None
+        elif (p / "config.json").is_file() and _read(p / "config.json").get("kind") in RUN_KINDS:
+            runs.append((p, _read(p / "config.json")))
+        else:
+            raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune) nor an `lvs eval` "
+                            "results folder (results.json); give only such folders")
+    ids = {(r.get("dataset_id") or r["dataset"]) for _, r in evals}
+    if len(ids) > 1:
+        names = ", ".join(f"{p} ({r['dataset']})" for p, r in evals)
+        raise UserError(f"the evaluations were run on different test datasets ({names}); "
+                        "report one test dataset at a time (rerun `lvs eval` on the same --dataset)")
+    return runs, evals
+
+
+def _read(p: Path) -> dict:
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def method_key(method: str) -> tuple[str, str, int | None]:
+    """(group key, label, seed) of a method string: a run's identity without its seed, the part of the
+    run it names (``best``, ``evals/update-N``) and its ``@`` options; other methods are their own key."""
+    path, *opts = method.split("@")
+    cfg = _read(Path(path) / "config.json")
+    if "identity" not in cfg:
+        return method, method, None
+    ident = dict(cfg["identity"])
+    seed = ident.pop("seed", None)
+    p = Path(path)
+    part = "best" if p.name == "best" else f"evals/{p.name}" if p.parent.name == "evals" else ""
+    root = p.parent.parent if part.startswith("evals") else p.parent if part else p
+    label = re.sub(r"[-_]?s(eed)?\d+$", "", root.name) + (f"/{part}" if part else "") + "".join(f"@{o}" for o in opts)
+    key = json.dumps([cfg.get("kind"), ident, part, opts], sort_keys=True)
+    return key, label, seed
+
+
+def group(results: dict) -> list[Group]:
+    out: dict[str, Group] = {}
+    for name, s in results["methods"].items():
+        key, label, seed = method_key(s.get("method", name))
+        g = out.setdefault(key, Group(label, s.get("method", name)))
+        g.seeds.append(seed)
+        g.summaries.append(s)
+    return list(out.values())
+
+
+def aggregate(g: Group, key: str = "success_rate") -> dict:
+    v = np.array([s[key] for s in g.summaries], float)
+    ok = v[np.isfinite(v)]
+    return {"mean": float(ok.mean()) if ok.size else float("nan"),
+            "sd": float(ok.std(ddof=1)) if ok.size > 1 else 0.0,
+            "min": float(ok.min()) if ok.size else float("nan"), "max": float(ok.max()) if ok.size else float("nan"),
+            "n": int(len(v))}
+
+
+def val_of(cfg: dict) -> tuple[str, str] | None:
+    """(name, split) of the dataset that chose a run's checkpoints, or None (no --val)."""
+    val = cfg.get("identity", {}).get("val")
+    if not val:
+        return None
+    split = cfg.get("val_split") or _read(Path(val) / "meta" / "lvs.json").get("split", "unknown")
+    return Path(val).name, split
+
+
+def _pct(x: float) -> str:
+    return "–" if x != x else f"{100 * x:.1f}"
+
+
+def _seed_cell(g: Group) -> str:
+    parts = []
+    for seed, s in zip(g.seeds, g.summaries):
+        lo, hi = s.get("success_rate_ci95", [float("nan")] * 2)
+        parts.append(f"{'s' + str(seed) + ': ' if seed is not None else ''}{_pct(s['success_rate'])} [{_pct(lo)}–{_pct(hi)}]")
+    return "; ".join(parts)
+
+
+def eval_table(results: dict) -> list[list[str]]:
+    """Rows (header first) of one evaluation: every group with its seeds, the paper beside ours."""
+    from eval.suites import paper_reference
+
+    suite = results.get("suite")
+    head = ["method", "seeds", "success (mean ± sd over seeds)", "each seed [95% Wilson]", "short", "long", "SPL",
+            "collisions"]
+    ref_cols = paper_reference(suite, None, None)[0]
+    rows = [head + [f"paper {c}" for c in ref_cols]]
+    for g in group(results):
+        a = aggregate(g)
+        spread = f" ± {_pct(a['sd'])} (range {_pct(a['min'])}–{_pct(a['max'])})" if a["n"] > 1 else ""
+        mean = lambda k: _pct(aggregate(g, k)["mean"])
+        coll = sum(s["collisions"] for s in g.summaries)
+        eps = sum(s["episodes"] for s in g.summaries)
+        ref = paper_reference(suite, g.method, g.summaries[0])[1]
+        rows.append([g.label, str(a["n"]), _pct(a["mean"]) + spread, _seed_cell(g), mean("success_rate_short"),
+                     mean("success_rate_long"), f"{aggregate(g, 'spl')['mean']:.3f}", f"{coll} / {eps}", *ref])
+    return rows
+
+
+def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
+    """One row per training run: what it is, what chose its best/ and where its val curve ended."""
+    from train.rundir import read_metrics
+
+    rows = [["run", "kind", "model", "seed", "steps", "chosen on (--val)", "val at start", "best val (at)", "val at end"]]
+    for p, cfg in runs:
+        ident = cfg.get("identity", {})
+        val = val_of(cfg)
+        m = read_metrics(p) if (p / "metrics.jsonl").exists() else []
+        key = "eval_success_rate" if cfg["kind"] == "lvs-finetune" else "val_accuracy"
+        at = "updates" if cfg["kind"] == "lvs-finetune" else "step"
+        ev = [x for x in m if key in x]
+        best = max(ev, key=lambda x: x[key]) if ev else None
+        f = lambda x: _pct(x[key]) if x else "–"
+        rows.append([p.name, cfg["kind"].removeprefix("lvs-"), cfg.get("model", {}).get("name", "?"), str(ident.get("seed", "?")),
+                     str(cfg.get("steps", "?")), f"{val[0]} ({val[1]}{' - chosen on test' if val[1] == 'test' else ''})" if val else "– (none)",
+                     f(ev[0] if ev else None), f"{f(best)} ({best[at]})" if best else "–", f(ev[-1] if ev else None)])
+    return rows
+
+
+def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> Path | None:
+    """Val success of every finetune run against updates and, where an evaluation scored its
+    ``evals/update-N/`` snapshots, their test success: one line pair per seed."""
+    from train.rundir import read_metrics
+
+    ft = [(p, c) for p, c in runs if c["kind"] == "lvs-finetune" and (p / "metrics.jsonl").exists()]
+    if not ft:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tests: dict[str, list[tuple[int, float]]] = {}
+    for _, r in evals:
+        for s in r["methods"].values():
+            p = Path(s.get("method", "").split("@")[0])
+            if p.parent.name == "evals" and "@" not in s.get("method", ""):
+                tests.setdefault(str(p.parent.parent.resolve()), []).append((int(p.name.split("-")[-1]), s["success_rate"]))
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    for i, (p, c) in enumerate(ft):
+        ev = [x for x in read_metrics(p) if "eval_success_rate" in x]
+        col = f"C{i % 10}"
+        ax.plot([x["updates"] for x in ev], [100 * x["eval_success_rate"] for x in ev], "o-", color=col, ms=3,
+                label=f"{p.name}: val (chose)")
+        t = sorted(tests.get(str(p.resolve()), []))
+        if t:
+            ax.plot([u for u, _ in t], [100 * v for _, v in t], "s--", color=col, ms=3, label=f"{p.name}: test (scored)")
+    ax.set_xlabel("DQN updates")
+    ax.set_ylabel("success [%]")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    dst = out / "assets" / "finetune-curves.png"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(dst, dpi=90)
+    plt.close(fig)
+    return dst
+
+
+def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
+    """Training-batch and val accuracy of every pretrain run against optimizer steps."""
+    from train.rundir import read_metrics
+
+    pre = [(p, c) for p, c in runs if c["kind"] == "lvs-pretrain" and (p / "metrics.jsonl").exists()]
+    if not pre:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    for i, (p, _) in enumerate(pre):
+        m, col = read_metrics(p), f"C{i % 10}"
+        tr = [x for x in m if "train_batch_accuracy" in x]
+        va = [x for x in m if "val_accuracy" in x]
+        ax.plot([x["step"] for x in tr], [100 * x["train_batch_accuracy"] for x in tr], "-", color=col, alpha=0.35, lw=1)
+        ax.plot([x["step"] for x in va], [100 * x["val_accuracy"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val")
+    ax.set_xlabel("optimizer steps")
+    ax.set_ylabel("action accuracy [%] (faint: training batches)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    dst = out / "assets" / "pretrain-curves.png"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(dst, dpi=90)
+    plt.close(fig)
+    return dst
+
+
+def build(paths: list[Path], out: Path) -> list[tuple[str, object]]:
+    """The page as blocks: ("h1"|"h2"|"p", text), ("table", rows), ("img"|"video", relative path)."""
+    runs, evals = classify(paths)
+    blocks: list[tuple[str, object]] = [("h1", "lvs results")]
+    if evals:
+        r0 = evals[0][1]
+        chose = sorted({v for v in (val_of(c) for _, c in runs) if v})
+        on_test = [n for n, sp in chose if sp == "test"]
+        said = ", ".join(f"{n} ({sp} split)" for n, sp in chose) or "no --val dataset among the given runs"
+        blocks.append(("p", f"Scored on {r0['dataset']} ({r0['split']} split, {r0['episodes']} episodes). The given runs' "
+                            f"checkpoints were chosen on: {said}. "
+                            + (f"CHOSEN ON TEST: {', '.join(on_test)} - those figures are optimistic. " if on_test else "")
+                            + "Intervals are 95% Wilson intervals of each seed's success; the spread is the sample "
+                            "standard deviation across training seeds."))
+    for p, r in evals:
+        blocks.append(("h2", f"{r.get('suite') or 'evaluation'}: {p.name}"))
+        blocks.append(("table", eval_table(r)))
+        dst = out / "assets" / p.name
+        for f in sorted(p.glob("*.png")):
+            dst.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, dst / f.name)
+            blocks.append(("img", f"assets/{p.name}/{f.name}"))
+        for f in sorted((p / "videos").glob("*.mp4")) if (p / "videos").is_dir() else []:
+            (dst / "videos").mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, dst / "videos" / f.name)
+            blocks.append(("video", f"assets/{p.name}/videos/{f.name}"))
+    if runs:
+        blocks.append(("h2", "training runs"))
+        blocks.append(("table", run_rows(runs)))
+        plot = pretrain_plot(runs, out)
+        if plot is not None:
+            blocks.append(("p", "Pretrain learning curves: action accuracy on the val frames (points) and on training batches (faint)."))
+            blocks.append(("img", str(plot.relative_to(out))))
+        plot = curves_plot(runs, evals, out)
+        if plot is not None:
+            blocks.append(("p", "Finetune learning curves: success on the val episodes that chose best/ (solid) and, "
+                                "where evaluated, the test success of the same snapshots (dashed)."))
+            blocks.append(("img", str(plot.relative_to(out))))
+    return blocks
+
+
+def render_md(blocks) -> str:
+    lines = []
+    for kind, x in blocks:
+        if kind in ("h1", "h2"):
+            lines += [("# " if kind == "h1" else "## ") + x, ""]
+        elif kind == "p":
+            lines += [x, ""]
+        elif kind == "table":
+            lines += ["| " + " | ".join(x[0]) + " |", "|" + "---|" * len(x[0])]
+            lines += ["| " + " | ".join(r) + " |" for r in x[1:]] + [""]
+        elif kind == "img":
+            lines += [f"![{Path(x).stem}]({x})", ""]
+        else:
+            lines += [f"[video: {Path(x).stem}]({x})", ""]
+    return "\n".join(lines)
+
+
+def render_html(blocks) -> str:
+    e = html.escape
+    body = []
+    for kind, x in blocks:
+        if kind in ("h1", "h2", "p"):
+            body.append(f"<{kind}>{e(x)}</{kind}>")
+        elif kind == "table":
+            head = "".join(f"<th>{e(c)}</th>" for c in x[0])
+            rows = "".join("<tr>" + "".join(f"<td>{e(c)}</td>" for c in r) + "</tr>" for r in x[1:])
+            body.append(f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>")
+        elif kind == "img":
+            body.append(f'<figure><img src="{e(x)}" alt="{e(Path(x).stem)}"><figcaption>{e(x)}</figcaption></figure>')
+        else:
+            body.append(f'<figure><video src="{e(x)}" controls muted loop playsinline preload="metadata"></video>'
+                        f"<figcaption>{e(x)}</figcaption></figure>")
+    style = ("body{font:14px/1.45 system-ui,sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:1em 0;font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px}"
+             "th{background:#f3f3f3}img,video{max-width:100%}figure{margin:1em 0}figcaption{color:#666;font-size:11px}")
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>lvs results</title><style>{style}</style>"
+            f"</head><body>{''.join(body)}</body></html>\n")
+
+
+def write(paths: list[Path], out: Path, overwrite: bool = False) -> Path:
+    """Check every input, build the page in a temporary folder beside ``out``, then move it in."""
+    out = Path(out)
+    classify(paths)  # every input checked before anything is written
+    if out.exists() and any(out.iterdir()) and not (out / "index.html").exists():
+        raise UserError(f"--out {out} holds other files; choose a new or empty folder")
+    if (out / "index.html").exists() and not overwrite:
+        raise UserError(f"--out {out} holds an earlier report; pass --overwrite to replace it or choose a new folder")
+    tmp = out.with_name(f".{out.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        blocks = build(paths, tmp)
+        (tmp / "README.md").write_text(render_md(blocks))
+        (tmp / "index.html").write_text(render_html(blocks))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return out

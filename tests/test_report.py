@@ -1,0 +1,97 @@
+"""`lvs report page`: real runs and a real evaluation, the page opened in headless Chromium."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+
+
+def _lvs(*args):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+
+
+def browser_check(index: Path, screenshot: Path | None = None) -> dict:
+    """Open ``index`` in headless Chromium; return what loaded: tables, images (with their natural
+    size), videos (with their duration) and the requests that failed."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        failed = []
+        page.on("requestfailed", lambda r: failed.append(r.url))
+        page.on("response", lambda r: failed.append(r.url) if r.status >= 400 else None)
+        page.goto(index.resolve().as_uri(), wait_until="load")
+        page.wait_for_function("""() => [...document.images].every(i => i.complete)
+            && [...document.querySelectorAll('video')].every(v => v.readyState >= 1 || v.error)""", timeout=30000)
+        got = page.evaluate("""() => ({
+            tables: document.querySelectorAll('table').length,
+            rows: [...document.querySelectorAll('table')].map(t => t.rows.length),
+            images: [...document.images].map(i => [i.getAttribute('src'), i.naturalWidth]),
+            videos: [...document.querySelectorAll('video')].map(v => [v.getAttribute('src'), v.duration, v.error && v.error.code]),
+        })""")
+        if screenshot is not None:
+            page.screenshot(path=str(screenshot), full_page=True)
+        browser.close()
+    got["failed"] = failed
+    return got
+
+
+@pytest.fixture(scope="module")
+def report_inputs(tiny_datasets, tmp_path_factory):
+    """Two seeds of one pretrain config, one other run, and an evaluation of them with videos."""
+    from train.pretrain import PretrainConfig, run
+
+    train, test = tiny_datasets
+    root = tmp_path_factory.mktemp("report")
+    runs = [run(PretrainConfig(dataset=train, model="lvs", out=root / f"lvs-s{s}", steps=3, batch_size=16, seed=s,
+                               checkpoint_every=3)) for s in (0, 1)]
+    r = _lvs("eval", "--dataset", test, "--out", root / "ev", "--method", "oracle", "--method", runs[0],
+             "--method", runs[1], "--method", f"{runs[0]}@smooth5", "--video", 1)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return root, runs, root / "ev"
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run installs it)")
+def test_report_page_renders_every_asset(report_inputs, tmp_path):
+    root, runs, ev = report_inputs
+    r = _lvs("report", "page", ev, *runs, "--out", tmp_path / "report")
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "report" / "README.md").read_text()
+    # the two seeds are one row with two seeds; each seed's Wilson interval is shown
+    row = next(line for line in md.splitlines() if line.startswith("| lvs |"))
+    assert "| 2 |" in row and "s0:" in row and "s1:" in row
+    assert "| lvs@smooth5 | 1 |" in md and "| oracle | 1 | 100.0 |" in md
+    got = browser_check(tmp_path / "report" / "index.html", tmp_path / "shot.png")
+    assert got["failed"] == []
+    assert got["tables"] == 2 and all(n >= 3 for n in got["rows"])
+    assert len(got["images"]) >= 3 and all(w > 0 for _, w in got["images"]), got["images"]
+    res = json.loads((ev / "results.json").read_text())
+    assert len(got["videos"]) == sum("video" in m for m in res["methods"].values()) == 4
+    assert all(d and d > 0 and err is None for _, d, err in got["videos"]), got["videos"]
+    assert (tmp_path / "shot.png").stat().st_size > 10_000
+
+
+def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
+    root, runs, ev = report_inputs
+    out = tmp_path / "report"
+    r = _lvs("report", "page", ev, tmp_path, "--out", out)  # tmp_path is neither a run nor an evaluation
+    assert r.returncode == 2 and str(tmp_path) in r.stderr and "neither a run folder" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
+    other = tmp_path / "ev-val"
+    assert _lvs("eval", "--dataset", tiny_val, "--out", other, "--method", "oracle").returncode == 0
+    r = _lvs("report", "page", ev, other, "--out", out)
+    assert r.returncode == 2 and "different test datasets" in r.stderr and not out.exists()
+    assert _lvs("report", "page", ev, "--out", out).returncode == 0
+    before = (out / "index.html").read_text()
+    r = _lvs("report", "page", *runs, "--out", out)
+    assert r.returncode == 2 and "--overwrite" in r.stderr and (out / "index.html").read_text() == before
