@@ -4,13 +4,16 @@
 - ``table2``: rewards and distances (the given ``lvs finetune`` runs, labelled by their own
   ``--reward`` / ``--distance``);
 - ``table3``: IBVS variants by scene family (plus the given lvs run, the paper's last row);
-- ``noise``: offset-noise sigma and coverage sweeps of the given lvs run, smoothed as in the paper.
+- ``noise``: offset-noise sigma and coverage sweeps of each given lvs run, smoothed as in the paper
+  (the figure shows their mean, each run faintly).
 """
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
+
+import numpy as np
 
 from lvs.errors import UserError
 
@@ -66,9 +69,10 @@ def expand(suite: str, methods: list[str]) -> list[str]:
             if "@" not in r and _model_of(r) == "lvs":  # smoothing applies to correspondence maps only
                 out.append(f"{r}@smooth5")
         return list(dict.fromkeys(out))
-    base = runs[0].split("@")[0]
-    out = [f"{base}@sigma{s}@smooth5" if s else f"{base}@smooth5" for s in NOISE_SIGMAS]
-    out += [f"{base}@coverage{c}@smooth5" for c in NOISE_COVERAGES]
+    out = []
+    for base in dict.fromkeys(r.split("@")[0] for r in runs):  # each run's sweep (seeds are grouped by the report)
+        out += [f"{base}@sigma{s}@smooth5" if s else f"{base}@smooth5" for s in NOISE_SIGMAS]
+        out += [f"{base}@coverage{c}@smooth5" for c in NOISE_COVERAGES]
     return list(dict.fromkeys(out))
 
 
@@ -170,15 +174,20 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        keys = list(names.values())
-        sig = [meth[k]["success_rate"] for k in keys[: len(NOISE_SIGMAS)]]
-        cov = [meth[k]["success_rate"] for k in keys[len(NOISE_SIGMAS) :]]
+        keys, n = list(names.values()), len(NOISE_SIGMAS) + len(NOISE_COVERAGES)
+        per_run = [[meth[k]["success_rate"] for k in keys[i : i + n]] for i in range(0, len(keys), n)]  # one sweep per run
+        mean = np.mean(per_run, 0)
+        sig, cov = mean[: len(NOISE_SIGMAS)], mean[len(NOISE_SIGMAS) :]
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-        ax[0].plot(NOISE_SIGMAS, [100 * s for s in sig], "o-", label="ours")
-        ax[0].plot(NOISE_SIGMAS, PAPER_SIGMA, "s--", label="paper")
+        for sweep in per_run if len(per_run) > 1 else []:
+            ax[0].plot(NOISE_SIGMAS, [100 * v for v in sweep[: len(NOISE_SIGMAS)]], "-", color="C0", alpha=0.3)
+            ax[1].plot(NOISE_COVERAGES, [100 * v for v in sweep[len(NOISE_SIGMAS) :]], "-", color="C0", alpha=0.3)
+        label = f"ours (mean of {len(per_run)} runs)" if len(per_run) > 1 else "ours"
+        ax[0].plot(NOISE_SIGMAS, [100 * s for s in sig], "o-", color="C0", label=label)
+        ax[0].plot(NOISE_SIGMAS, PAPER_SIGMA, "s--", color="C1", label="paper")
         ax[0].set_xlabel("offset noise sigma [px at the evaluated resolution]")
-        ax[1].plot(NOISE_COVERAGES, [100 * c for c in cov], "o-", label="ours")
-        ax[1].plot(NOISE_COVERAGES, PAPER_COVERAGE, "s--", label="paper")
+        ax[1].plot(NOISE_COVERAGES, [100 * c for c in cov], "o-", color="C0", label=label)
+        ax[1].plot(NOISE_COVERAGES, PAPER_COVERAGE, "s--", color="C1", label="paper")
         ax[1].set_xlabel("coverage")
         ax[1].invert_xaxis()
         for a in ax:

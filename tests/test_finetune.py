@@ -89,6 +89,13 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tiny_
     assert all(a >= b for a, b in zip(eps, eps[1:]))  # epsilon keeps decaying across the resume
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert (out / "best" / "model.safetensors").exists()
+    # every evaluated policy is kept (the test curves), the starting one included; best/ is the first
+    # evaluation with the highest val success, so the pretrained start competes too
+    snaps = sorted(p.name for p in (out / "evals").iterdir())
+    assert snaps[0] == "update-0000000" and snaps[-1] == "update-0000300" and "update-0000150" in snaps
+    best_at = json.loads((out / "best" / "config.json").read_text())["best_updates"]
+    top = max(e["eval_success_rate"] for e in evals)
+    assert best_at == next(e["updates"] for e in evals if e["eval_success_rate"] == top)
     assert (out / "qnet.safetensors").exists() and (out / "checkpoints" / "update-0000300" / "target.safetensors").exists()
     assert json.loads((out / "config.json").read_text())["kind"] == "lvs-finetune"
     # the run's model reloads to bit-identical outputs of its last checkpoint
@@ -201,3 +208,17 @@ def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, 
     res = tmp_path / "res"
     assert _lvs("eval", "--dataset", short, "--out", res, "--method", out).returncode == 0
     assert json.loads((res / "results.json").read_text())["methods"]["ft"]["steps"] <= 3
+
+
+def test_oracle_margin_loss_is_zero_only_where_the_expert_leads_by_the_margin():
+    import torch
+
+    from train.dqn import oracle_margin_loss
+
+    q = torch.tensor([[0.0, 0.5, 0.2], [0.3, 0.0, 0.0]])
+    expert = torch.tensor([1, 1])
+    # row 0: the expert's action leads by 0.3 >= 0.1 -> 0; row 1: max(0.3 + 0.1, 0 + 0, 0 + 0.1) - 0 = 0.4
+    assert float(oracle_margin_loss(q, expert, 0.1)) == pytest.approx(0.2)
+    q.requires_grad_(True)
+    oracle_margin_loss(q, expert, 0.1).backward()
+    assert q.grad[0].abs().sum() == 0 and q.grad[1, 1] < 0 < q.grad[1, 0]

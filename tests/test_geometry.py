@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 
 from lvs import geometry as g
@@ -41,6 +42,18 @@ def test_rewards():
     assert g.reward_progress(2.0, 1.0, 2.0) == pytest.approx(0.5)
     assert g.reward_progress(0.5, 1.0, 2.0) == pytest.approx(0.5)  # positive even when moving away
     assert g.reward_progress(0.0, 3.0, 2.0) == 0.0
+    assert g.reward_dist_delta(1.0, 1.5, 2.0) == pytest.approx(-0.25)  # moving away costs what approaching paid
+    assert g.reward_dist_delta(3.0, 2.5, 2.0) == 0.0
+
+
+def test_dist_delta_cannot_be_farmed():
+    """Any path's dist-delta rewards telescope to 1 - min(d_end / d_init, 1): approach-retreat
+    cycles earn nothing, unlike DistMinimize, which pays for every re-approach."""
+    rng = np.random.default_rng(0)
+    d = np.concatenate([[2.0], rng.uniform(0.1, 3.0, 40), [0.5]])
+    delta = sum(g.reward_dist_delta(a, b, 2.0) for a, b in zip(d, d[1:]))
+    assert delta == pytest.approx(1 - 0.5 / 2.0)
+    assert sum(g.reward_dist_minimize(a, b, 2.0) for a, b in zip(d, d[1:])) > 3 * delta
 
 
 def test_action_kinematics():

@@ -85,9 +85,7 @@ class ModelConfig:
         """Channels of one encoder input."""
         if self.name == "lvs":
             return (3 if self.use_valid_mask else 2) + (2 if self.coords else 0)
-        if self.name == "locomotion":
-            return 9
-        return 3
+        return 9 if self.name == "locomotion" else 3
 
     @property
     def inputs(self) -> tuple[str, ...]:
@@ -108,8 +106,8 @@ class ModelConfig:
 
 
 def _identity(cfg, drop: tuple[str, ...]) -> dict:
-    d = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-    for k in drop:  # what a resumed run may change (its length, its folder, how it runs)
+    d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}  # paths from any cwd
+    for k in drop:  # what a resumed run may change (its length, its folder, how it runs, how often it reports)
         d.pop(k)
     return d
 
@@ -166,7 +164,7 @@ class PretrainConfig:
         self.model = ModelConfig.from_dict({**asdict(m), "resolution": res})
 
     def identity(self) -> dict:
-        return _identity(self, ("steps", "out", "device"))
+        return _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
 
 
 @dataclass

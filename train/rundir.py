@@ -93,7 +93,11 @@ def prepare_run_dir(run: Path, kind: str, identity: dict, label: str) -> bool:
         if old.get("kind") != kind:
             raise UserError(f"--out {run} holds a run of another kind ({old.get('kind')!r}); choose a new folder")
         if old.get("identity") != identity:
-            raise UserError(f"--out {run} holds a {label} run with other settings; rerun with the same options to resume, or choose a new --out")
+            was = old.get("identity") or {}
+            diff = ", ".join(f"--{k.replace('_', '-')} {was.get(k)} there, {identity.get(k)} now"
+                             for k in sorted(set(was) | set(identity)) if was.get(k) != identity.get(k))
+            raise UserError(f"--out {run} holds a {label} run with other settings ({diff}); rerun with the same options "
+                            "to resume, or choose a new --out")
         return True
     run.mkdir(parents=True, exist_ok=True)
     return False

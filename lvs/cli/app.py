@@ -338,8 +338,10 @@ def main(argv: list[str] | None = None) -> None:
 
 
 from lvs.cli.demo import demo  # noqa: E402  (in a module of its own)
+from lvs.cli.reproduce import reproduce  # noqa: E402
 
 app.command()(demo)
+app.command()(reproduce)
 
 if __name__ == "__main__":
     main()

@@ -56,3 +56,7 @@ def demo(
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
+    from eval.page import write as write_page
+
+    page = write_page([out / "eval", run_dir, ft_dir], out / "report", overwrite=True)
+    typer.echo(f"[demo] results page (open in a browser): {page / 'index.html'}")

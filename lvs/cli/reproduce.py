@@ -1,0 +1,152 @@
+"""``lvs reproduce``: the paper's tables from nothing, as a list of ordinary ``lvs`` commands.
+
+Each step is the command a user would type (``--dry-run`` prints them all). A step that finished is
+recorded in ``OUT/reproduce-done.json`` and skipped on the next call; a step that was interrupted
+is run again with the same command, which resumes it (datagen redoes only unfinished shards, the
+training runs continue from their last checkpoint, an evaluation starts over). Rerun the same
+``lvs reproduce`` command to continue where it stopped.
+
+What is chosen is chosen on the val split (``--val`` of every training run); the test split is only
+scored, by ``lvs eval``, once per table. Every trained row has ``len(seeds)`` training seeds, which
+``lvs report page`` groups (mean, spread, each seed's Wilson interval).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+@dataclass(frozen=True)
+class Scale:
+    train: int  # train episodes
+    val: int
+    test: int  # the benchmark test split (the tables)
+    resolution: int
+    pretrain_steps: int  # lvs
+    baseline_steps: int  # siamese, locomotion, inverse-dynamics
+    finetune_steps: int
+    seeds: tuple = (0, 1, 2)
+    baselines: tuple = ("siamese", "locomotion", "inverse-dynamics")
+    rewards: tuple = (("progress", "polar"), ("progress", "pose"))  # Table II rows beside the default
+    noise: bool = True
+    extra: tuple = ()  # further arguments of every finetune (tiny runs)
+    eval_every: int = 1000
+
+
+SCALES = {
+    # the README's tables: about 7 hours on the 2-core machine (see the README)
+    "paper": Scale(train=800, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=800, finetune_steps=6000),
+    # one session (about 2.5 hours): fewer train episodes and updates, no Table II reward runs, no baselines' seeds 1-2
+    "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
+                     finetune_steps=2000, rewards=(), noise=False),
+    # a minute: the machinery end to end (the test suite runs it)
+    "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
+                   seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10,
+                   extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile")),
+}
+
+
+def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
+    """(name, lvs arguments) of every step, in order."""
+    d, r = out / "datasets", out / "runs"
+    ds = {k: d / f"{k}-{s.resolution}" for k in ("train", "val", "test")}
+    steps: list[tuple[str, list[str]]] = []
+    for split, n, seed in (("train", s.train, 1), ("val", s.val, 0), ("test", s.test, 1)):
+        steps.append((f"datagen-{split}", ["datagen", "--out", ds[split], "--split", split, "--episodes", n, "--seed", seed,
+                                           "--workers", workers, "--resolution", s.resolution]))
+    pre = lambda model, seed: r / f"pretrain-{model}-s{seed}"
+    ft = lambda tag, seed: r / f"finetune-{tag}-s{seed}"
+    for model, n in (("lvs", s.pretrain_steps), *((b, s.baseline_steps) for b in s.baselines)):
+        for seed in s.seeds:
+            steps.append((f"pretrain-{model}-s{seed}", ["pretrain", "--dataset", ds["train"], "--val", ds["val"], "--model", model,
+                                                        "--out", pre(model, seed), "--steps", n, "--seed", seed,
+                                                        "--eval-every", max(n // 15, 1)]))
+    for tag, reward, distance in (("lvs", None, None), *((f"{rw}-{dist}", rw, dist) for rw, dist in s.rewards)):
+        for seed in s.seeds:
+            opt = ["--reward", reward, "--distance", distance] if reward else []
+            steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", pre("lvs", seed), "--out", ft(tag, seed), "--val", ds["val"],
+                                                      "--steps", s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
+                                                      "--checkpoint-every", s.eval_every, *opt, *s.extra]))
+    ev = out / "eval"
+    m = lambda paths: [x for p in paths for x in ("--method", p)]
+    best = [ft("lvs", k) / "best" for k in s.seeds]
+    table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
+    steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
+    table2 = [ft(t, k) / "best" for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards)) for k in s.seeds]
+    steps.append(("eval-table2", ["eval", "--dataset", ds["test"], "--out", ev / "table2", "--suite", "table2", *m(table2),
+                                  *m(ft("lvs", k) for k in s.seeds)]))
+    steps.append(("eval-table3", ["eval", "--dataset", ds["test"], "--out", ev / "table3", "--suite", "table3", *m(best),
+                                  "--video", 2]))
+    if s.noise:
+        steps.append(("eval-noise", ["eval", "--dataset", ds["test"], "--out", ev / "noise", "--suite", "noise", *m(best)]))
+    snaps = [ft("lvs", k) / "evals" / f"update-{u:07d}" for k in s.seeds
+             for u in range(0, s.finetune_steps + 1, s.eval_every)]
+    steps.append(("eval-curves", ["eval", "--dataset", ds["test"], "--out", ev / "curves", *m(snaps)]))
+    runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
+                                                                          for k in s.seeds]
+    evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), "curves")]
+    steps.append(("report", ["report", "page", *evals, *runs, "--out", out / "report", "--overwrite"]))
+    return [(name, [str(a) for a in args]) for name, args in steps]
+
+
+def _same_dataset(args: list[str]) -> bool:
+    """Whether the datagen step's --out already holds that dataset, complete (datagen refuses to redo it)."""
+    a = dict(zip(args[1::2], args[2::2]))
+    try:
+        m = json.loads((Path(a["--out"]) / "meta" / "lvs.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (m.get("split"), m.get("seed"), len(m.get("episodes", [])), m.get("resolution")) == (
+        a["--split"], int(a["--seed"]), int(a["--episodes"]), int(a["--resolution"]))
+
+
+def reproduce(
+    out: Annotated[Path, typer.Option(help="Folder for the datasets, runs, evaluations and the report.")] = Path("out/reproduce"),
+    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here), session (~2.5 h) or smoke (a minute).")] = "paper",
+    workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
+) -> None:
+    """Reproduce the paper's tables: datagen (train / val / test), the pretrains and finetunes with 3 seeds (chosen on val), the eval suites on the test split, and `lvs report page`. Rerun the same command to resume where it stopped."""
+    from lvs.errors import UserError
+
+    if scale not in SCALES:
+        raise UserError(f"unknown --scale {scale!r}; use one of {', '.join(SCALES)}")
+    steps = plan(out, SCALES[scale], workers)
+    done_file = out / "reproduce-done.json"
+    done = json.loads(done_file.read_text()) if done_file.exists() else {}
+    if done.get("scale", scale) != scale:
+        raise UserError(f"{out} holds a --scale {done['scale']} reproduction; use that scale or another --out")
+    if dry_run:
+        for name, args in steps:
+            typer.echo(f"{'[done] ' if name in done.get('steps', {}) else ''}lvs {' '.join(args)}")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    done.setdefault("scale", scale)
+    done.setdefault("steps", {})
+    for i, (name, args) in enumerate(steps, 1):
+        if name in done["steps"]:
+            continue
+        if name.startswith("datagen-") and _same_dataset(args):
+            typer.echo(f"[reproduce {i}/{len(steps)}] {args[2]}: already there (same split, seed and episodes)", err=True)
+            done["steps"][name] = {"seconds": 0.0, "reused": True}
+            continue
+        typer.echo(f"[reproduce {i}/{len(steps)}] lvs {' '.join(args)}", err=True)
+        if name.startswith("eval-"):
+            args = [*args, "--overwrite"]  # an interrupted evaluation starts over
+        t0 = time.perf_counter()
+        rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
+        if rc != 0:
+            typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
+            raise typer.Exit(rc)
+        done["steps"][name] = {"seconds": round(time.perf_counter() - t0, 1)}
+        done_file.write_text(json.dumps(done, indent=1))
+    total = sum(v["seconds"] for v in done["steps"].values())
+    typer.echo(f"{out / 'report' / 'index.html'}  ({len(steps)} steps, {total / 60:.1f} min of step time)")

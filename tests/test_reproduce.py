@@ -1,0 +1,40 @@
+"""`lvs reproduce --scale smoke`: every step for real at a tiny size, then a rerun that redoes nothing."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _lvs(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, cwd=cwd,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+@pytest.mark.slow
+def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
+    out = tmp_path / "rep"
+    r = _lvs("reproduce", "--scale", "smoke", "--out", out)
+    assert r.returncode == 0, r.stderr[-3000:]
+    done = json.loads((out / "reproduce-done.json").read_text())
+    plan = _lvs("reproduce", "--scale", "smoke", "--out", out, "--dry-run").stdout.splitlines()
+    assert len(done["steps"]) == len(plan) and all(line.startswith("[done] lvs ") for line in plan)
+    md = (out / "report" / "README.md").read_text()
+    for table in ("table1", "table2", "table3", "curves"):
+        assert f"## {table}" in md or f": {table}" in md
+    # two seeds of each trained row are grouped into one row
+    assert any(line.startswith("| pretrain-lvs |") and "| 2 |" in line for line in md.splitlines())
+    again = _lvs("reproduce", "--scale", "smoke", "--out", out)
+    assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone
+
+
+def test_reproduce_bad_input(tmp_path):
+    r = _lvs("reproduce", "--scale", "huge", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "--scale" in r.stderr and not (tmp_path / "x").exists()
+    r = _lvs("reproduce", "--scale", "paper", "--out", tmp_path / "x", "--dry-run")
+    assert r.returncode == 0 and len(r.stdout.splitlines()) > 20 and not (tmp_path / "x").exists()
