@@ -28,6 +28,8 @@ import numpy as np
 from lvs.errors import UserError
 
 RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
+SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
+                "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage"}
 
 
 @dataclass
@@ -78,12 +80,25 @@ def method_key(method: str) -> tuple[str, str, int | None]:
         return method, method, None
     ident = dict(cfg["identity"])
     seed = ident.pop("seed", None)
+    if ident.get("init"):  # a finetune of each seed's own pretrain run: the same up to seeds
+        ident["init"] = _seedless(Path(ident["init"]))
     p = Path(path)
     part = "best" if p.name == "best" else f"evals/{p.name}" if p.parent.name == "evals" else ""
     root = p.parent.parent if part.startswith("evals") else p.parent if part else p
     label = re.sub(r"[-_]?s(eed)?\d+$", "", root.name) + (f"/{part}" if part else "") + "".join(f"@{o}" for o in opts)
     key = json.dumps([cfg.get("kind"), ident, part, opts], sort_keys=True)
     return key, label, seed
+
+
+def _seedless(run: Path):
+    """A run's identity without its seed (and its init run's, recursively); its path if it has none."""
+    ident = dict(_read(run / "config.json").get("identity") or {})
+    if not ident:
+        return str(run)
+    ident.pop("seed", None)
+    if ident.get("init"):
+        ident["init"] = _seedless(Path(ident["init"]))
+    return ident
 
 
 def group(results: dict) -> list[Group]:
@@ -254,7 +269,7 @@ def build(paths: list[Path], out: Path) -> list[tuple[str, object]]:
                             + "Intervals are 95% Wilson intervals of each seed's success; the spread is the sample "
                             "standard deviation across training seeds."))
     for p, r in evals:
-        blocks.append(("h2", f"{r.get('suite') or 'evaluation'}: {p.name}"))
+        blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name})"))
         blocks.append(("table", eval_table(r)))
         dst = out / "assets" / p.name
         for f in sorted(p.glob("*.png")):

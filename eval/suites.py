@@ -151,7 +151,8 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
             if rd is None:
                 continue
             r = meth[key]
-            label = {"dist-minimize": "DistMinimize", "progress": "Progress"}[rd[0]] + " + " + {"polar": "d_polar", "pose": "d_pose"}[rd[1]]
+            label = {"dist-minimize": "DistMinimize", "dist-delta": "DistDelta", "progress": "Progress"}.get(rd[0], rd[0]) \
+                + " + " + {"polar": "d_polar", "pose": "d_pose"}.get(rd[1], rd[1])
             lines.append(f"| {label} | `{key}` | {_pct(r['success_rate'])} | {_pct(r['success_rate_short'])} | "
                          f"{_pct(r['success_rate_long'])} | {PAPER_TABLE2.get(rd, '–')} |")
     elif suite == "table3":

@@ -23,12 +23,13 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     done = json.loads((out / "reproduce-done.json").read_text())
     plan = _lvs("reproduce", "--scale", "smoke", "--out", out, "--dry-run").stdout.splitlines()
-    assert len(done["steps"]) == len(plan) and all(line.startswith("[done] lvs ") for line in plan)
+    assert len(done["steps"]) == len(plan) and all(line.startswith("[done] ") and ": lvs " in line for line in plan)
     md = (out / "report" / "README.md").read_text()
-    for table in ("table1", "table2", "table3", "curves"):
-        assert f"## {table}" in md or f": {table}" in md
-    # two seeds of each trained row are grouped into one row
-    assert any(line.startswith("| pretrain-lvs |") and "| 2 |" in line for line in md.splitlines())
+    for title in ("## Table I:", "## Table II:", "## Table III:", "(curves)"):
+        assert title in md
+    # two seeds of each trained row are grouped into one row (finetunes of each seed's own pretrain too)
+    for label in ("pretrain-lvs", "pretrain-siamese", "finetune-lvs/best", "finetune-lvs/evals/update-0000020"):
+        assert any(line.startswith(f"| {label} |") and "| 2 |" in line for line in md.splitlines()), label
     again = _lvs("reproduce", "--scale", "smoke", "--out", out)
     assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone
 
@@ -38,3 +39,5 @@ def test_reproduce_bad_input(tmp_path):
     assert r.returncode == 2 and "--scale" in r.stderr and not (tmp_path / "x").exists()
     r = _lvs("reproduce", "--scale", "paper", "--out", tmp_path / "x", "--dry-run")
     assert r.returncode == 0 and len(r.stdout.splitlines()) > 20 and not (tmp_path / "x").exists()
+    r = _lvs("reproduce", "--out", tmp_path / "x", "--only", "nothing-*")
+    assert r.returncode == 2 and "--only" in r.stderr and not (tmp_path / "x").exists()

@@ -176,17 +176,17 @@ class FinetuneConfig:
     """Start from this lvs pretrain (or finetune) run."""
     model: str | None = None
     """Start from scratch with this model (lvs, siamese, inverse-dynamics) instead of --init."""
-    steps: int = 10000
+    steps: int = 6000
     """DQN updates (one per environment step after --learning-starts); a rerun with more extends the run."""
     resolution: int | None = None
     """Image size from scratch (64, 128, 256); with --init it must match the run."""
     # --- the task
-    reward: str = "dist-minimize"
+    reward: str = "dist-delta"
     """dist-minimize (the paper's), dist-delta (the same without max(0, .): retreating costs) or progress (Sadeghi's)."""
     distance: str = "polar"
     """Distance the reward uses: polar (d_polar) or pose (LaValle)."""
-    success_bonus: float = 0.0
-    """Reward added on success (the authors' code used 50; off by default)."""
+    success_bonus: float = 1.0
+    """Reward added on success (1 = a whole path's distance reward; the authors' code used 50 on their scale)."""
     smooth: int | None = None
     """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
     # --- DQN (the paper, the authors' code)
@@ -210,8 +210,8 @@ class FinetuneConfig:
     """Double DQN targets (online net picks a', target net scores it)."""
     grad_clip: float = 1.0
     """Gradients clamped to +- this value (the authors)."""
-    oracle_margin: float = 0.0
-    """DQfD large-margin loss toward the expert's action at visited states (DAgger labels); 0 = off."""
+    oracle_margin: float = 0.05
+    """DQfD large-margin loss toward the expert's action at visited states (DAgger labels); 0 = plain DQN."""
     # --- exploration
     eps_start: float | None = None
     """Initial epsilon. Default 0.9 from scratch (the authors), 0.3 with --init."""

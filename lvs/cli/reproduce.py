@@ -4,7 +4,8 @@ Each step is the command a user would type (``--dry-run`` prints them all). A st
 recorded in ``OUT/reproduce-done.json`` and skipped on the next call; a step that was interrupted
 is run again with the same command, which resumes it (datagen redoes only unfinished shards, the
 training runs continue from their last checkpoint, an evaluation starts over). Rerun the same
-``lvs reproduce`` command to continue where it stopped.
+``lvs reproduce`` command to continue where it stopped; ``--only GLOB`` runs some steps (two such
+processes may run side by side on different steps, one per core).
 
 What is chosen is chosen on the val split (``--val`` of every training run); the test split is only
 scored, by ``lvs eval``, once per table. Every trained row has ``len(seeds)`` training seeds, which
@@ -18,8 +19,9 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from fnmatch import fnmatch
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -35,7 +37,8 @@ class Scale:
     finetune_steps: int
     seeds: tuple = (0, 1, 2)
     baselines: tuple = ("siamese", "locomotion", "inverse-dynamics")
-    rewards: tuple = (("progress", "polar"), ("progress", "pose"))  # Table II rows beside the default
+    # Table II: the paper's rewards with plain DQN (no success bonus, no oracle margin), beside the default
+    rewards: tuple = (("dist-minimize", "polar"), ("progress", "polar"), ("progress", "pose"))
     noise: bool = True
     extra: tuple = ()  # further arguments of every finetune (tiny runs)
     eval_every: int = 1000
@@ -71,7 +74,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                                         "--eval-every", max(n // 15, 1)]))
     for tag, reward, distance in (("lvs", None, None), *((f"{rw}-{dist}", rw, dist) for rw, dist in s.rewards)):
         for seed in s.seeds:
-            opt = ["--reward", reward, "--distance", distance] if reward else []
+            opt = ["--reward", reward, "--distance", distance, "--success-bonus", 0, "--oracle-margin", 0] if reward else []
             steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", pre("lvs", seed), "--out", ft(tag, seed), "--val", ds["val"],
                                                       "--steps", s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
                                                       "--checkpoint-every", s.eval_every, *opt, *s.extra]))
@@ -97,6 +100,15 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     return [(name, [str(a) for a in args]) for name, args in steps]
 
 
+def _record(done_file: Path, done: dict) -> None:
+    """Write the finished steps, merged with what another ``lvs reproduce --only`` process recorded."""
+    cur = json.loads(done_file.read_text()) if done_file.exists() else {}
+    done["steps"] = {**cur.get("steps", {}), **done["steps"]}
+    tmp = done_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(done, indent=1))
+    tmp.replace(done_file)
+
+
 def _same_dataset(args: list[str]) -> bool:
     """Whether the datagen step's --out already holds that dataset, complete (datagen refuses to redo it)."""
     a = dict(zip(args[1::2], args[2::2]))
@@ -113,6 +125,7 @@ def reproduce(
     scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here), session (~2.5 h) or smoke (a minute).")] = "paper",
     workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
+    only: Annotated[Optional[list[str]], typer.Option(help="Run only the steps whose name matches this glob (repeatable), e.g. 'eval-*'; --dry-run lists the names.")] = None,
 ) -> None:
     """Reproduce the paper's tables: datagen (train / val / test), the pretrains and finetunes with 3 seeds (chosen on val), the eval suites on the test split, and `lvs report page`. Rerun the same command to resume where it stopped."""
     from lvs.errors import UserError
@@ -120,13 +133,17 @@ def reproduce(
     if scale not in SCALES:
         raise UserError(f"unknown --scale {scale!r}; use one of {', '.join(SCALES)}")
     steps = plan(out, SCALES[scale], workers)
+    if only:
+        steps = [st for st in steps if any(fnmatch(st[0], pat) for pat in only)]
+        if not steps:
+            raise UserError(f"--only {' '.join(only)} matches no step; `lvs reproduce --dry-run` lists them")
     done_file = out / "reproduce-done.json"
     done = json.loads(done_file.read_text()) if done_file.exists() else {}
     if done.get("scale", scale) != scale:
         raise UserError(f"{out} holds a --scale {done['scale']} reproduction; use that scale or another --out")
     if dry_run:
         for name, args in steps:
-            typer.echo(f"{'[done] ' if name in done.get('steps', {}) else ''}lvs {' '.join(args)}")
+            typer.echo(f"{'[done] ' if name in done.get('steps', {}) else ''}{name}: lvs {' '.join(args)}")
         return
     out.mkdir(parents=True, exist_ok=True)
     done.setdefault("scale", scale)
@@ -137,6 +154,7 @@ def reproduce(
         if name.startswith("datagen-") and _same_dataset(args):
             typer.echo(f"[reproduce {i}/{len(steps)}] {args[2]}: already there (same split, seed and episodes)", err=True)
             done["steps"][name] = {"seconds": 0.0, "reused": True}
+            _record(done_file, done)
             continue
         typer.echo(f"[reproduce {i}/{len(steps)}] lvs {' '.join(args)}", err=True)
         if name.startswith("eval-"):
@@ -147,6 +165,7 @@ def reproduce(
             typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
             raise typer.Exit(rc)
         done["steps"][name] = {"seconds": round(time.perf_counter() - t0, 1)}
-        done_file.write_text(json.dumps(done, indent=1))
+        _record(done_file, done)
     total = sum(v["seconds"] for v in done["steps"].values())
-    typer.echo(f"{out / 'report' / 'index.html'}  ({len(steps)} steps, {total / 60:.1f} min of step time)")
+    page = out / "report" / "index.html"
+    typer.echo(f"{page if page.exists() else out}  ({len(done['steps'])} steps done, {total / 60:.1f} min of step time)")
