@@ -25,10 +25,10 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     plan = _lvs("reproduce", "--scale", "smoke", "--out", out, "--dry-run").stdout.splitlines()
     assert len(done["steps"]) == len(plan) and all(line.startswith("[done] ") and ": lvs " in line for line in plan)
     md = (out / "report" / "README.md").read_text()
-    for title in ("## Table I:", "## Table II:", "## Table III:", "(curves)"):
+    for title in ("## Table I:", "## Table II:", "## Table III:", "(curves-s0)", "(curves-s1)"):
         assert title in md
     # two seeds of each trained row are grouped into one row (finetunes of each seed's own pretrain too)
-    for label in ("pretrain-lvs", "pretrain-siamese", "finetune-lvs/best", "finetune-lvs/evals/update-0000020"):
+    for label in ("pretrain-lvs", "pretrain-siamese", "finetune-lvs/best"):
         assert any(line.startswith(f"| {label} |") and "| 2 |" in line for line in md.splitlines()), label
     again = _lvs("reproduce", "--scale", "smoke", "--out", out)
     assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone

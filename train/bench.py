@@ -111,13 +111,11 @@ def _collector_steps_per_s(cfg, resolution: int, n_workers: int, seconds: float,
     """The finetune's own collector (``train.envpool.Collector``) without updates: env workers step
     round-robin, this process acts (epsilon 0.3) and stores every observation in the replay buffer.
     The clock starts once every worker has delivered its first observation."""
-    from train.envpool import Collector, env_kwargs, make_envs
-    from train.inputs import online_shapes
+    from train.envpool import Collector, env_kwargs, make_envs, stored_arrays
     from train.replay import ReplayBuffer
 
-    mcfg = cfg.model_config
-    envs = make_envs(n_workers, env_kwargs(cfg, resolution), mcfg, 0, 0)
-    buf = ReplayBuffer(4096, online_shapes(mcfg), streams=n_workers)
+    envs = make_envs(n_workers, env_kwargs(cfg, resolution), cfg.model_config, 0, 0, cfg.oracle_margin > 0)
+    buf = ReplayBuffer(4096, stored_arrays(cfg), streams=n_workers)
     col = Collector(envs, buf, act, lambda t: 0.3, 0, {"env_steps": 0, "episodes": 0})
     try:
         while any(o is None for o in col.obs) or col.i != 0:

@@ -20,6 +20,17 @@ import numpy as np
 INFO_KEYS = ("success", "collision", "steps", "d_polar", "scene")
 
 
+def stored_arrays(cfg) -> dict:
+    """What the replay buffer holds per frame for a finetune config: the model's inputs
+    (``train.inputs.online_shapes``) and, with ``--oracle-margin``, the expert's action."""
+    from train.inputs import online_shapes
+
+    shapes = online_shapes(cfg.model_config)
+    if cfg.oracle_margin > 0:
+        shapes["oracle_action"] = ((), np.int16)
+    return shapes
+
+
 def env_kwargs(cfg, resolution: int) -> dict:
     """``ServoNavEnv`` arguments of a finetune config's training env."""
     return dict(scenes=cfg.scenes or "train", resolution=resolution, max_steps=cfg.max_steps, reward=cfg.reward,

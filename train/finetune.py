@@ -39,8 +39,7 @@ def run(cfg: FinetuneConfig) -> Path:
     from lvs.dataset import load_episodes
     from train import dqn
     from train.curves import plot_learning_curve
-    from train.envpool import Collector, env_kwargs, make_envs
-    from train.inputs import online_shapes
+    from train.envpool import Collector, env_kwargs, make_envs, stored_arrays
     from train.models import build_model, load_model, save_model
     from train.policy import PolicyController
     from train.qnet import QNetwork
@@ -129,10 +128,7 @@ def run(cfg: FinetuneConfig) -> Path:
 
     # ------------------------------------------------------------------ experience
     envs = make_envs(cfg.workers, env_kwargs(cfg, res), mcfg, smooth, cfg.seed, cfg.oracle_margin > 0)
-    shapes = online_shapes(mcfg)
-    if cfg.oracle_margin > 0:
-        shapes["oracle_action"] = ((), np.int16)
-    buf = ReplayBuffer(cfg.buffer_size, shapes, streams=len(envs))
+    buf = ReplayBuffer(cfg.buffer_size, stored_arrays(cfg), streams=len(envs))
 
     def act(arrays: dict) -> int:  # greedy, with the online net's running statistics
         q.eval()

@@ -90,12 +90,12 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                   "--video", 2]))
     if s.noise:
         steps.append(("eval-noise", ["eval", "--dataset", ds["test"], "--out", ev / "noise", "--suite", "noise", *m(best)]))
-    snaps = [ft("lvs", k) / "evals" / f"update-{u:07d}" for k in s.seeds
-             for u in range(0, s.finetune_steps + 1, s.eval_every)]
-    steps.append(("eval-curves", ["eval", "--dataset", ds["test"], "--out", ev / "curves", *m(snaps)]))
+    for k in s.seeds:  # the test curve of each seed's finetune: every snapshot it evaluated on val
+        snaps = [ft("lvs", k) / "evals" / f"update-{u:07d}" for u in range(0, s.finetune_steps + 1, s.eval_every)]
+        steps.append((f"eval-curves-s{k}", ["eval", "--dataset", ds["test"], "--out", ev / f"curves-s{k}", *m(snaps)]))
     runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
                                                                           for k in s.seeds]
-    evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), "curves")]
+    evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds))]
     steps.append(("report", ["report", "page", *evals, *runs, "--out", out / "report", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
