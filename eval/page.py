@@ -78,20 +78,17 @@ def method_key(method: str) -> tuple[str, str, int | None]:
     cfg = _read(Path(path) / "config.json")
     if "identity" not in cfg:
         return method, method, None
-    ident = dict(cfg["identity"])
-    seed = ident.pop("seed", None)
-    if ident.get("init"):  # a finetune of each seed's own pretrain run: the same up to seeds
-        ident["init"] = _seedless(Path(ident["init"]))
     p = Path(path)
     part = "best" if p.name == "best" else f"evals/{p.name}" if p.parent.name == "evals" else ""
     root = p.parent.parent if part.startswith("evals") else p.parent if part else p
     label = re.sub(r"[-_]?s(eed)?\d+$", "", root.name) + (f"/{part}" if part else "") + "".join(f"@{o}" for o in opts)
-    key = json.dumps([cfg.get("kind"), ident, part, opts], sort_keys=True)
-    return key, label, seed
+    key = json.dumps([cfg.get("kind"), _seedless(p), part, opts], sort_keys=True)
+    return key, label, cfg["identity"].get("seed")
 
 
 def _seedless(run: Path):
-    """A run's identity without its seed (and its init run's, recursively); its path if it has none."""
+    """A run's identity without its seed and with its init run's the same way (a finetune of each
+    seed's own pretrain run is the same up to seeds); its path if it has none."""
     ident = dict(_read(run / "config.json").get("identity") or {})
     if not ident:
         return str(run)
@@ -113,11 +110,9 @@ def group(results: dict) -> list[Group]:
 
 def aggregate(g: Group, key: str = "success_rate") -> dict:
     v = np.array([s[key] for s in g.summaries], float)
-    ok = v[np.isfinite(v)]
-    return {"mean": float(ok.mean()) if ok.size else float("nan"),
-            "sd": float(ok.std(ddof=1)) if ok.size > 1 else 0.0,
-            "min": float(ok.min()) if ok.size else float("nan"), "max": float(ok.max()) if ok.size else float("nan"),
-            "n": int(len(v))}
+    ok = v[np.isfinite(v)] if np.isfinite(v).any() else np.array([np.nan])
+    return {"mean": float(ok.mean()), "sd": float(ok.std(ddof=1)) if ok.size > 1 else 0.0,
+            "min": float(ok.min()), "max": float(ok.max()), "n": int(len(v))}
 
 
 def val_of(cfg: dict) -> tuple[str, str] | None:
@@ -210,13 +205,18 @@ def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], o
         t = sorted(tests.get(str(p.resolve()), []))
         if t:
             ax.plot([u for u, _ in t], [100 * v for _, v in t], "s--", color=col, ms=3, label=f"{p.name}: test (scored)")
-    ax.set_xlabel("DQN updates")
-    ax.set_ylabel("success [%]")
     ax.set_ylim(0, 100)
+    return _save(fig, ax, "DQN updates", "success [%]", "lower left", out / "assets" / "finetune-curves.png")
+
+
+def _save(fig, ax, xlabel: str, ylabel: str, legend: str, dst: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc=legend)
     fig.tight_layout()
-    dst = out / "assets" / "finetune-curves.png"
     dst.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(dst, dpi=90)
     plt.close(fig)
@@ -242,16 +242,8 @@ def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
         va = [x for x in m if "val_accuracy" in x]
         ax.plot([x["step"] for x in tr], [100 * x["train_batch_accuracy"] for x in tr], "-", color=col, alpha=0.35, lw=1)
         ax.plot([x["step"] for x in va], [100 * x["val_accuracy"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val")
-    ax.set_xlabel("optimizer steps")
-    ax.set_ylabel("action accuracy [%] (faint: training batches)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    dst = out / "assets" / "pretrain-curves.png"
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(dst, dpi=90)
-    plt.close(fig)
-    return dst
+    return _save(fig, ax, "optimizer steps", "action accuracy [%] (faint: training batches)", "lower right",
+                 out / "assets" / "pretrain-curves.png")
 
 
 def build(paths: list[Path], out: Path) -> list[tuple[str, object]]:
