@@ -210,7 +210,7 @@ def finetune(
     device: Annotated[str, typer.Option(help=doc(FT, "device"))] = FT.device,
     seed: Annotated[int, typer.Option(help=doc(FT, "seed"))] = FT.seed,
 ) -> None:
-    """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best --val success), metrics.jsonl, TensorBoard and learning_curve.png."""
+    """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best --val success, the start included), evals/update-N/ (each evaluated policy), metrics.jsonl, TensorBoard and learning_curve.png. The defaults (dist-delta reward, success bonus, oracle margin) hold the pretrained policy's gains; --reward dist-minimize --success-bonus 0 --oracle-margin 0 is the paper's DQN."""
     cfg = FT(
         out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
