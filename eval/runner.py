@@ -129,7 +129,7 @@ def run(cfg: EvalConfig) -> dict:
     """Evaluate every method; write the outputs; return the results dict."""
     from tqdm import tqdm
 
-    from lvs.dataset import load_episodes
+    from lvs.dataset import dataset_id, load_episodes
     from lvs.env import ServoNavEnv
     from lvs.rollout import run_episode
     from train.policy import PolicyController
@@ -146,7 +146,7 @@ def run(cfg: EvalConfig) -> dict:
     _check_out(cfg)
     env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
-               "dataset_id": _dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
+               "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
     rows, records_by, videos = [], {}, {}
     for method, name, ctrl in zip(cfg.methods, names, controllers):
         recs = []
@@ -206,14 +206,6 @@ def run(cfg: EvalConfig) -> dict:
     (cfg.out / "results.md").write_text(md)
     _plots(cfg.out, results, records_by, episodes)
     return results
-
-
-def _dataset_id(root: Path) -> str:
-    """What identifies a dataset's episodes: its ``meta/lvs.json`` (split, seed, scenes, counts)."""
-    import hashlib
-
-    p = Path(root) / "meta" / "lvs.json"
-    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else ""
 
 
 def markdown_table(results: dict) -> str:

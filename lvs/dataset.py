@@ -14,6 +14,15 @@ from lvs.errors import UserError
 GENERATOR = "lvs.datagen"
 
 
+def dataset_id(root: Path) -> str:
+    """What identifies a dataset's episodes: a hash of its ``meta/lvs.json`` (split, seed, scenes,
+    every episode's start and goal); ``lvs eval`` records it so reports never mix test sets."""
+    import hashlib
+
+    p = Path(root) / "meta" / "lvs.json"
+    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else ""
+
+
 def dataset_meta(root: Path) -> dict:
     """``meta/lvs.json`` of an lvs dataset, or a UserError naming what is wrong."""
     root = Path(root)
