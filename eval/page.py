@@ -51,8 +51,8 @@ def classify(paths: list[Path]) -> tuple[list[tuple[Path, dict]], list[tuple[Pat
                 evals.append((p, json.loads((p / "results.json").read_text())))
             except ValueError:
                 raise UserError(f"{p}/results.json is not valid JSON; rerun `lvs eval --out {p} --overwrite`") from None
-        elif (p / "config.json").is_file() and _read(p / "config.json").get("kind") in RUN_KINDS:
-            runs.append((p, _read(p / "config.json")))
+        elif (cfg := _read(p / "config.json")).get("kind") in RUN_KINDS:
+            runs.append((p, cfg))
         else:
             raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune) nor an `lvs eval` "
                             "results folder (results.json); give only such folders")
