@@ -92,8 +92,8 @@ def test_oracle_goes_straight_to_a_goal_ahead_and_turns_toward_one_aside():
 class _Cfg:
     device, gamma, grad_clip, freeze_encoder = "cpu", 0.5, 1.0, False
 
-    def __init__(self, double):
-        self.double = double
+    def __init__(self, double, oracle_margin=0.0):
+        self.double, self.oracle_margin = double, oracle_margin
 
 
 def _qnet_with_bias(bias, dueling=False):
@@ -138,6 +138,19 @@ def test_one_dqn_update_on_a_hand_made_batch(double):
     np.add.at(g, act, np.clip(err, -1, 1) / len(act))
     moved = q.net.head.bias.detach().numpy() - np.array([0.0, 0.2, 0.4, 0.0, 0.0, 3.0, 0.0])
     np.testing.assert_allclose(moved, -1e-2 * np.sign(g), atol=1e-5)
+
+
+def test_dqn_update_adds_the_oracle_margin_loss():
+    from train import dqn
+
+    q = _qnet_with_bias([0.0, 0.2, 0.4, 0.0, 0.0, 3.0, 0.0])
+    q_target = _qnet_with_bias([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    cur, act, rew, term, nxt = _batch(np.random.default_rng(0))
+    plain, _ = dqn.td_update(q, q_target, torch.optim.SGD(q.trainable(), lr=0.0), (cur, act, rew, term, nxt), _Cfg(True))
+    # the expert's actions: 5 leads by 2.6 >= 0.1 (no loss); 2 trails 5 by 2.6 (loss 2.6 + 0.1)
+    cur["oracle_action"] = np.array([5, 5, 2, 2], np.int16)
+    both, _ = dqn.td_update(q, q_target, torch.optim.SGD(q.trainable(), lr=0.0), (cur, act, rew, term, nxt), _Cfg(True, 0.1))
+    assert both - plain == pytest.approx((0 + 0 + 2.7 + 2.7) / 4, rel=1e-5)
 
 
 def test_head_calibration_fits_the_returns_and_keeps_the_ranking():
