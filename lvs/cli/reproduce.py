@@ -47,10 +47,10 @@ class Scale:
 SCALES = {
     # the README's tables: about 7 hours on the 2-core machine (see the README)
     "paper": Scale(train=800, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=800, finetune_steps=6000),
-    # one session (about 2.5 hours): fewer train episodes and updates, no Table II reward runs, no baselines' seeds 1-2
+    # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure
     "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
                      finetune_steps=2000, rewards=(), noise=False),
-    # a minute: the machinery end to end (the test suite runs it)
+    # 3 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
                    seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10,
                    extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile")),
@@ -122,7 +122,7 @@ def _same_dataset(args: list[str]) -> bool:
 
 def reproduce(
     out: Annotated[Path, typer.Option(help="Folder for the datasets, runs, evaluations and the report.")] = Path("out/reproduce"),
-    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here), session (~2.5 h) or smoke (a minute).")] = "paper",
+    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (3 min).")] = "paper",
     workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
     only: Annotated[Optional[list[str]], typer.Option(help="Run only the steps whose name matches this glob (repeatable), e.g. 'eval-*'; --dry-run lists the names.")] = None,
