@@ -246,9 +246,9 @@ def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
                  out / "assets" / "pretrain-curves.png")
 
 
-def build(paths: list[Path], out: Path) -> list[tuple[str, object]]:
-    """The page as blocks: ("h1"|"h2"|"p", text), ("table", rows), ("img"|"video", relative path)."""
-    runs, evals = classify(paths)
+def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> list[tuple[str, object]]:
+    """The page of ``classify``'s runs and evaluations as blocks: ("h1"|"h2"|"p", text), ("table",
+    rows), ("img"|"video", relative path)."""
     blocks: list[tuple[str, object]] = [("h1", "lvs results")]
     if evals:
         r0 = evals[0][1]
@@ -329,7 +329,7 @@ def render_html(blocks) -> str:
 def write(paths: list[Path], out: Path, overwrite: bool = False) -> Path:
     """Check every input, build the page in a temporary folder beside ``out``, then move it in."""
     out = Path(out)
-    classify(paths)  # every input checked before anything is written
+    runs, evals = classify(paths)  # every input checked before anything is written
     if out.exists() and any(out.iterdir()) and not (out / "index.html").exists():
         raise UserError(f"--out {out} holds other files; choose a new or empty folder")
     if (out / "index.html").exists() and not overwrite:
@@ -338,7 +338,7 @@ def write(paths: list[Path], out: Path, overwrite: bool = False) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        blocks = build(paths, tmp)
+        blocks = build(runs, evals, tmp)
         (tmp / "README.md").write_text(render_md(blocks))
         (tmp / "index.html").write_text(render_html(blocks))
     except BaseException:

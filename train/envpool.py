@@ -48,7 +48,7 @@ class EnvRunner:
         self.env = ServoNavEnv(**env_kwargs)
         self.cfg, self.seed = model_cfg, seed
         self.source = CorrespondenceSource(smooth=smooth)
-        # the expert's action at every stored frame (the finetune's --oracle-weight loss)
+        # the expert's action at every stored frame (the finetune's --oracle-margin loss)
         self.oracle = Oracle() if oracle_labels else None
 
     def _arrays(self, obs: dict) -> dict:
