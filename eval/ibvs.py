@@ -6,7 +6,9 @@ the authors' code does (GMU-vision-robotics/View-Invariant-Visual-Servoing-for-N
    7 x 7, at 256x256 the first point 31 px in, spacing 32 px, so every feature keeps a margin from
    the border; scaled to the resolution - the 4 with the largest L1 offset (our default grid is
    denser: see ``GAIN`` below); ``gtdense``: every 4th valid pixel of the GT map;
-   ``sift`` / ``orb`` / ``akaze``: keypoints matched between the current and the goal image.
+   ``sift`` / ``orb`` / ``akaze``: keypoints matched between the current and the goal image;
+   ``corr:RUN``: every 4th pixel the learned estimator (``lvs.corrnet``) marks valid, read from its
+   map of the two images as ``gtdense`` reads the GT map (the paper's LearnedCorr row).
 2. **Control law.** The camera velocity ``[v_x, v_z, omega_y]`` (OpenCV camera frame: x right, y down,
    z forward) is ``v_c = -gain L^+ (s - s*)`` over the stacked points, with the planar interaction
    matrix of a point (u, v) at depth Z, (u0, v0) the principal point::
@@ -100,8 +102,14 @@ class IBVS:
     def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
-                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None):
-        if features not in FEATURES:
+                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None, corr_run: str | None = None):
+        self._estimator = None
+        if features == "corr":
+            from lvs.corrnet import read_config
+
+            read_config(corr_run, "IBVS features corr:")  # a run that is not an estimator fails here
+            self.corr_run = corr_run
+        elif features not in FEATURES:
             raise ValueError(f"unknown IBVS features {features!r}; use one of {', '.join(FEATURES)}")
         if depth not in DEPTHS:
             raise ValueError(f"unknown IBVS depth {depth!r}; use one of {', '.join(DEPTHS)}")
@@ -113,7 +121,7 @@ class IBVS:
         # one median depth for all features: chosen on val for noisy depth only (81.1% vs. 45.0%
         # per point; with GT depth per point is better, 92.2% vs. 79.4%)
         self.median_depth = (depth == "noisydepth") if median_depth is None else median_depth
-        self.name = f"ibvs-{features}-{depth}"
+        self.name = f"ibvs-{features if features != 'corr' else 'corr:' + str(corr_run)}-{depth}"
         self.seed = seed
         self.dense_stride = dense_stride
         self.K: Intrinsics | None = None
@@ -135,9 +143,16 @@ class IBVS:
     # ------------------------------------------------------------------ features
     def matches(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
         """Current and goal pixel positions ``(N, 2)`` of the matched features."""
-        if self.features not in ("gt4", "gtdense"):
+        if self.features not in ("gt4", "gtdense", "corr"):
             return self._matcher.match(obs["rgb"], obs["goal_rgb"])
-        cmap = obs["correspondence"]
+        if self.features == "corr":
+            if self._estimator is None:
+                from lvs.corrnet import Estimator
+
+                self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:")
+            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"])
+        else:
+            cmap = obs["correspondence"]
         if self.features == "gt4":
             u, v = grid_pixels(cmap.shape[0], self.margin_px, self.grid).T
             keep = cmap[v, u, 2] > 0.5

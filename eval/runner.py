@@ -31,12 +31,17 @@ IBVS_OPTIONS = ("@continuous, @gainG, @stopPX2 (mean squared error at 256x256), 
 
 
 def make_ibvs(method: str, seed: int = 0) -> IBVS:
-    """``ibvs[-FEATURES-DEPTH][@option...]``, e.g. ``ibvs-gt4-gtdepth@continuous@gain0.5``."""
+    """``ibvs[-FEATURES-DEPTH][@option...]``, e.g. ``ibvs-gt4-gtdepth@continuous@gain0.5``, or with
+    the learned estimator's features ``ibvs-corr:CORR_RUN-DEPTH``."""
     base, *opts = method.split("@")
     base = "ibvs-gt4-gtdepth" if base == "ibvs" else base
     parts = base.split("-")
-    if base not in IBVS_VARIANTS or len(parts) != 3:
-        raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}")
+    corr_run = None
+    if base.startswith("ibvs-corr:") and base.rsplit("-", 1)[-1] in DEPTHS:
+        feat, depth = base[5:].rsplit("-", 1)
+        corr_run, parts = feat[5:], ["ibvs", "corr", depth]
+    elif base not in IBVS_VARIANTS or len(parts) != 3:
+        raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}, and ibvs-corr:CORR_RUN-DEPTH")
     kw: dict = {}
     for o in opts:
         try:
@@ -66,7 +71,7 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     if bad:
         raise UserError(f"IBVS option @{bad[0]} out of range in {method!r}: need @grid >= 2, 0 <= @margin < 127, "
                         "@gain > 0, @stop >= 0, @minv >= 0, 0 < @turn <= 45")
-    ctrl = IBVS(parts[1], parts[2], seed=seed, **kw)
+    ctrl = IBVS(parts[1], parts[2], seed=seed, corr_run=corr_run, **kw)
     ctrl.name = method
     return ctrl
 
@@ -127,6 +132,10 @@ def _check_out(cfg: EvalConfig) -> None:
 
 def run(cfg: EvalConfig) -> dict:
     """Evaluate every method; write the outputs; return the results dict."""
+    if cfg.suite == "corr":
+        from eval.corrsuite import run as run_corr
+
+        return run_corr(cfg)
     from tqdm import tqdm
 
     from lvs.dataset import dataset_id, load_episodes

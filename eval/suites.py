@@ -5,7 +5,9 @@
   ``--reward`` / ``--distance``);
 - ``table3``: IBVS variants by scene family (plus the given lvs run, the paper's last row);
 - ``noise``: offset-noise sigma and coverage sweeps of each given lvs run, smoothed as in the paper
-  (the figure shows their mean, each run faintly).
+  (the figure shows their mean, each run faintly);
+- ``corr``: correspondence estimated from RGB alone (DIS, SIFT, each ``corr:RUN``) against the GT
+  map, on the dataset's frames (``eval.corrsuite``).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 
 from lvs.errors import UserError
 
-SUITES = ("table1", "table2", "table3", "noise")
+SUITES = ("table1", "table2", "table3", "noise", "corr")
 
 PAPER_TABLE1 = {  # success short / long
     "locomotion": (26.5, 18.2),
@@ -53,6 +55,10 @@ def expand(suite: str, methods: list[str]) -> list[str]:
     """The methods a suite evaluates, given the user's ``--method`` list."""
     if suite not in SUITES:
         raise UserError(f"unknown --suite {suite!r}; use one of {', '.join(SUITES)}")
+    if suite == "corr":
+        from eval.corrsuite import check_methods
+
+        return check_methods(methods)
     runs = _runs(methods)
     if suite == "table3":
         return list(dict.fromkeys(["oracle", *[k for k in PAPER_TABLE3 if k != "lvs"], *methods]))

@@ -166,3 +166,46 @@ def colorize(cmap: np.ndarray, max_px: float | None = None) -> np.ndarray:
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
     rgb[~valid] = 0
     return rgb
+
+
+# --------------------------------------------------------------------------- estimate quality
+
+POOL_CELLS = 16  # the policy's perception module sees the map at 16 x 16
+
+
+def pooled(cmap: np.ndarray, cells: int = POOL_CELLS) -> np.ndarray:
+    """(..., H, W, 3) maps -> (..., cells, cells, 3): the mean offset per cell with invalid pixels
+    read as zero (as the policy reads them) and the fraction of valid pixels of the cell."""
+    h, w = cmap.shape[-3:-1]
+    m = np.asarray(cmap, np.float32)
+    m = m.reshape(m.shape[:-3] + (cells, h // cells, cells, w // cells, 3))
+    return m.mean(axis=(-4, -2))
+
+
+def estimate_errors(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Sums for the quality of estimated maps ``pred`` against GT maps ``gt`` (both (B, H, W, 3)),
+    to be added over batches and finished by :func:`finish_errors`."""
+    pv, gv = pred[..., 2] > 0.5, gt[..., 2] > 0.5
+    both = pv & gv
+    err = np.hypot(pred[..., 0] - gt[..., 0], pred[..., 1] - gt[..., 1])[both]
+    pp, pg = pooled(pred), pooled(gt)
+    cell = pg[..., 2] > 0
+    perr = np.hypot(pp[..., 0] - pg[..., 0], pp[..., 1] - pg[..., 1])[cell]
+    return {"pairs": len(pred), "both": int(both.sum()), "epe_sum": float(err.sum()),
+            "within1": int((err < 1).sum()), "within3": int((err < 3).sum()), "within5": int((err < 5).sum()),
+            "inter": int(both.sum()), "union": int((pv | gv).sum()), "gt_valid": int(gv.sum()), "pred_valid": int(pv.sum()),
+            "cells": int(cell.sum()), "pooled_sum": float(perr.sum()), "epe_list": err}
+
+
+def finish_errors(acc: list[dict]) -> dict:
+    """The summary of :func:`estimate_errors` sums: end-point error (px) on the pixels valid in both
+    maps (mean and median), the share of those within 1 / 3 / 5 px, validity IoU, coverage (the share
+    of GT-valid pixels the estimate marks valid), precision (the share of estimate-valid pixels that
+    are GT-valid) and the 16 x 16 pooled end-point error over the cells with any GT-valid pixel."""
+    s = {k: sum(a[k] for a in acc) for k in acc[0] if k != "epe_list"}
+    errs = np.concatenate([a["epe_list"] for a in acc]) if acc else np.zeros(0)
+    both = max(s["both"], 1)
+    return {"pairs": s["pairs"], "epe_px": s["epe_sum"] / both, "epe_median_px": float(np.median(errs)) if len(errs) else float("nan"),
+            "within_1px": s["within1"] / both, "within_3px": s["within3"] / both, "within_5px": s["within5"] / both,
+            "valid_iou": s["inter"] / max(s["union"], 1), "coverage": s["inter"] / max(s["gt_valid"], 1),
+            "precision": s["inter"] / max(s["pred_valid"], 1), "pooled16_epe_px": s["pooled_sum"] / max(s["cells"], 1)}

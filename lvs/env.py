@@ -5,6 +5,10 @@ The robot sees its current view and a goal view; 7 discrete actions (CONTRACTS Â
 ``correspondence`` (float32 H x W x 3, GT map current -> goal). ``reset(options={"episode": ep})``
 takes an explicit :class:`lvs.episodes.Episode` (or its dict); without one it samples a start/goal
 pair with the paper's rules and the 1/256 overlap check from the env's scenes.
+
+``correspondence="learned:CORR_RUN"`` fills ``correspondence`` with a trained estimator's map of the
+two RGB images (``lvs.corrnet``) instead of the GT map (``"gt"``, the default); the GT map is then
+in ``info["correspondence_gt"]``, for comparison and never for the policy.
 """
 
 from __future__ import annotations
@@ -47,6 +51,7 @@ class ServoNavEnv(gym.Env):
         renderer: str = "tiny",
         render_mode: str | None = None,
         max_sample_tries: int = 200,
+        correspondence: str = "gt",
     ):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
@@ -58,6 +63,15 @@ class ServoNavEnv(gym.Env):
             raise ValueError(f"unknown distance {distance!r}; use one of {', '.join(DISTANCES)}")
         self.scene_ids = list(scenes)
         self.resolution = check_resolution(resolution)
+        self._estimator = None
+        if correspondence.startswith("learned:") and len(correspondence) > 8:
+            from lvs.corrnet import Estimator
+
+            self._estimator = Estimator(correspondence[8:], self.resolution, what='correspondence="learned:..."')
+        elif correspondence != "gt":
+            raise ValueError(f"unknown correspondence {correspondence!r}; use 'gt' or 'learned:CORR_RUN'")
+        self.correspondence = correspondence
+        self._gt_map = None
         self.max_steps = int(max_steps)
         self.reward_name, self.distance_name = reward, distance
         self._reward_fn, self._dist_fn = REWARDS[reward], DISTANCES[distance]
@@ -157,6 +171,10 @@ class ServoNavEnv(gym.Env):
             rgb, depth = self.world.render(self.pose)
         self._rgb = rgb
         cmap = correspondence_map(depth, self.pose, self.goal_depth, self.goal, self.world.intrinsics)
+        if self._estimator is not None:
+            self._gt_map = cmap
+            n = float(self.resolution)
+            cmap = np.clip(self._estimator.estimate(rgb, self.goal_rgb), -n, n)
         # fresh goal arrays each step: callers may keep (and modify) what they were given
         return {
             "rgb": rgb,
@@ -167,7 +185,9 @@ class ServoNavEnv(gym.Env):
         }
 
     def _info(self, success: bool) -> dict:
+        extra = {} if self._estimator is None else {"correspondence_gt": self._gt_map}
         return {
+            **extra,
             "pose": self.pose,
             "goal": self.goal,
             "scene": self.episode.scene,

@@ -1,11 +1,13 @@
 """Correspondence sources at test time: the ground-truth map as the paper corrupts it (smoothing,
-offset noise, coverage), or a map estimated from the two RGB images alone - OpenCV's DIS optical
-flow, or sparse keypoint matches (SIFT / ORB / AKAZE, ratio test, epipolar RANSAC) densified. The
-keypoint matcher is also IBVS's feature source. OpenCV and numpy only."""
+offset noise, coverage), or a map estimated from the two RGB images alone - our learned estimator
+(``corr:RUN``, ``lvs.corrnet``), OpenCV's DIS optical flow, or sparse keypoint matches (SIFT / ORB /
+AKAZE, ratio test, epipolar RANSAC) densified. The keypoint matcher is also IBVS's feature source.
+OpenCV and numpy (torch only for the learned estimator)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -115,11 +117,25 @@ class CorrespondenceSource:
     smooth: int = 0  # averaging filter size (0 = off)
     sigma: float = 0.0  # Gaussian offset noise, px
     coverage: float = 1.0  # probability that a correspondence is kept
-    estimate: str = "gt"  # gt | dis | sift
+    estimate: str = "gt"  # gt | dis | sift | corr
     mirror: bool = False  # test-time augmentation: average the outputs on the input and its mirror image
+    corr_run: str | None = None  # the estimator run of estimate == "corr"
 
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
+        self._estimator = None
+
+    @classmethod
+    def for_model(cls, cfg) -> "CorrespondenceSource":
+        """The source a policy was trained on: its smoothing, and its estimator when it has one."""
+        return cls(smooth=cfg.smooth, estimate="corr" if getattr(cfg, "corr", None) else "gt", corr_run=getattr(cfg, "corr", None))
+
+    def load(self, resolution: int) -> None:
+        """Load (and check) the learned estimator now, for images of ``resolution``."""
+        if self.estimate == "corr" and self._estimator is None:
+            from lvs.corrnet import Estimator
+
+            self._estimator = Estimator(Path(self.corr_run), resolution, what="@corr:")
 
     def reset(self) -> None:
         """A new episode (a new goal image)."""
@@ -140,17 +156,22 @@ class CorrespondenceSource:
                     src.coverage = float(o[8:])
                 elif o in ("dis", "sift", "gt"):
                     src.estimate = o
+                elif o.startswith("corr:") and len(o) > 5:
+                    from lvs.corrnet import read_config
+
+                    src.estimate, src.corr_run = "corr", o[5:]
+                    read_config(Path(src.corr_run), "@corr:")  # a run that is not an estimator fails here
                 elif o == "mirror":
                     src.mirror = True
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift or @mirror") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN or @mirror") from None
         return src
 
     @property
     def tag(self) -> str:
-        parts = [] if self.estimate == "gt" else [self.estimate]
+        parts = [] if self.estimate == "gt" else [f"corr-{Path(self.corr_run).name}" if self.estimate == "corr" else self.estimate]
         if self.sigma:
             parts.append(f"sigma{self.sigma:g}")
         if self.coverage < 1:
@@ -163,7 +184,10 @@ class CorrespondenceSource:
 
     def apply(self, obs: dict, rng: np.random.Generator | None) -> np.ndarray:
         """The map the policy sees for observation ``obs`` (``rng`` drives the corruptions)."""
-        if self.estimate == "dis":
+        if self.estimate == "corr":
+            self.load(obs["rgb"].shape[0])
+            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"])
+        elif self.estimate == "dis":
             cmap = dis_correspondence(obs["rgb"], obs["goal_rgb"])
         elif self.estimate == "sift":
             if self._sift is None:

@@ -14,6 +14,7 @@ from functools import cache
 from pathlib import Path
 
 from lvs.errors import UserError
+from train.checks import check_corr, check_device, not_test, positive
 
 MODEL_NAMES = ("lvs", "inverse-dynamics", "siamese", "locomotion")
 #: models with a single-frame form, usable as a Q-function online
@@ -39,16 +40,10 @@ def doc(cls, name: str) -> str:
     return _field_docs(cls)[name]
 
 
-def _positive(cfg, *names: str) -> None:
-    for name in names:
-        if getattr(cfg, name) <= 0:
-            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(cfg, name)}")
-
-
 @dataclass
 class ModelConfig:
     name: str = "lvs"
-    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese or locomotion."""
+    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese, locomotion; or corr (the correspondence estimator)."""
     resolution: int = 128
     """Input image size in pixels (64, 128 or 256); set from the training dataset."""
     use_valid_mask: bool = True
@@ -61,6 +56,8 @@ class ModelConfig:
     """Hidden ReLU layer of this width in the action module (0 = the paper's single linear layer)."""
     head_dropout: float = 0.0
     """Dropout on that hidden layer (needs --head-hidden)."""
+    corr: str | None = None
+    """lvs: a correspondence estimator run (`lvs pretrain --model corr`) whose maps the policy reads in training and at test time, RGB only; default: the GT map."""
     num_actions: int = NUM_ACTIONS
     """Outputs of the action module."""
 
@@ -79,6 +76,8 @@ class ModelConfig:
             raise UserError("--coords applies to --model lvs only")
         if self.smooth < 0:
             raise UserError(f"--smooth must be 0 (off) or a filter size, got {self.smooth}")
+        if self.corr and self.name != "lvs":
+            raise UserError(f"--corr applies to --model lvs (the policy on the correspondence map); {self.name} reads RGB images")
 
     @property
     def in_channels(self) -> int:
@@ -148,20 +147,23 @@ class PretrainConfig:
 
         self.dataset, self.out = Path(self.dataset), Path(self.out)
         self.val = Path(self.val) if self.val else None
-        _positive(self, "steps", "batch_size", "eval_every", "checkpoint_every", "val_frames")
+        positive(self, "steps", "batch_size", "eval_every", "checkpoint_every", "val_frames")
         if not self.lr > 0:
             raise UserError(f"--lr must be positive, got {self.lr}")
         if self.lr_schedule not in ("cosine", "constant"):
             raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
-        _check_device(self.device)
+        check_device(self.device)
         res = int(dataset_meta(self.dataset)["resolution"])
         if self.val is not None:
             vmeta = dataset_meta(self.val)
             if (vres := int(vmeta["resolution"])) != res:
                 raise UserError(f"--val {self.val} is {vres}x{vres} but --dataset is {res}x{res}; use datasets of one resolution")
-            _not_test("--val", self.val, vmeta["split"])
+            not_test("--val", self.val, vmeta["split"])
         m = ModelConfig(name=self.model) if isinstance(self.model, str) else self.model
         self.model = ModelConfig.from_dict({**asdict(m), "resolution": res})
+        if self.model.corr:
+            check_corr(self.model.corr, self.model.name, res)
+            self.model.corr = str(Path(self.model.corr).resolve())  # from any cwd
 
     def identity(self) -> dict:
         return _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
@@ -189,6 +191,8 @@ class FinetuneConfig:
     """Reward added on success (1 = a whole path's distance reward; the authors' code used 50 on their scale)."""
     smooth: int | None = None
     """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
+    corr: str | None = None
+    """Estimator run whose maps the env workers give the policy (RGB only). Default: the init run's --corr (none: the GT map)."""
     # --- DQN (the paper, the authors' code)
     batch_size: int = 128
     """Minibatch size."""
@@ -272,7 +276,7 @@ class FinetuneConfig:
             raise UserError(f"unknown --reward {self.reward!r}; use one of {', '.join(REWARDS)}")
         if self.distance not in DISTANCES:
             raise UserError(f"unknown --distance {self.distance!r}; use one of {', '.join(DISTANCES)}")
-        _positive(self, "steps", "batch_size", "buffer_size", "train_freq", "target_update", "eval_every",
+        positive(self, "steps", "batch_size", "buffer_size", "train_freq", "target_update", "eval_every",
                   "checkpoint_every", "max_steps")
         if self.learning_starts < self.batch_size:
             raise UserError(f"--learning-starts ({self.learning_starts}) must be at least --batch-size ({self.batch_size})")
@@ -289,7 +293,7 @@ class FinetuneConfig:
         for name in ("eval_episodes", "threads"):
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        _check_device(self.device)
+        check_device(self.device)
         if self.scenes:
             from lvs.scenes import load_scene
 
@@ -308,11 +312,14 @@ class FinetuneConfig:
             self.model_config = ModelConfig(name=self.model, resolution=res, smooth=self.smooth or 0)
         if self.smooth is not None:
             self.model_config.smooth = self.smooth
+        if self.corr is not None:
+            check_corr(self.corr, self.model_config.name, self.model_config.resolution)
+            self.model_config.corr = str(Path(self.corr).resolve())
         if self.val is not None:
             from lvs.dataset import load_episodes
 
             vset = load_episodes(self.val, resolution=self.model_config.resolution, what="--val")  # checks it now
-            _not_test("--val", self.val, vset.split)
+            not_test("--val", self.val, vset.split)
 
     def _init_model_config(self) -> ModelConfig:
         from train.rundir import read_run_config
@@ -331,20 +338,3 @@ class FinetuneConfig:
     def identity(self) -> dict:
         return _identity(self, ("steps", "out", "device", "workers", "threads", "eval_every", "checkpoint_every",
                                 "eval_episodes", "compile"))
-
-
-def _not_test(option: str, root: Path, split: str) -> None:
-    """Nothing is chosen on the test split: it is only ever scored, by `lvs eval`."""
-    if split == "test":
-        raise UserError(f"{option} {root} is a test-split dataset, which is only scored by `lvs eval`; "
-                        f"choose on a validation split: `lvs datagen --split val --out DIR`, then {option} DIR")
-
-
-def _check_device(device: str) -> None:
-    if device.startswith("cuda"):
-        import torch  # only when a GPU is asked for
-
-        if not torch.cuda.is_available():
-            raise UserError(f"--device {device}: no CUDA device here; use --device cpu")
-    elif device != "cpu":
-        raise UserError(f"unknown --device {device!r}; use cpu or cuda")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,6 +102,38 @@ def build_cache(root: Path) -> Path:
     return path
 
 
+def build_corr_cache(root: Path, corr_run: Path, batch: int = 64) -> Path:
+    """The learned estimator's map of every frame of ``root`` (current view -> its goal view), as
+    float16 in ``$LVS_CACHE/train-cache/``, keyed by the dataset's cache and the estimator's weights,
+    so a policy trained ``--corr RUN`` reads what it will see at test time."""
+    import h5py
+    from tqdm import tqdm
+
+    from lvs.corrnet import Estimator
+
+    base = build_cache(root)
+    weights = Path(corr_run) / "model.safetensors"
+    h = hashlib.sha1(weights.read_bytes() if weights.exists() else b"")
+    h.update((Path(corr_run) / "config.json").read_bytes() if (Path(corr_run) / "config.json").exists() else b"")
+    path = base.with_name(f"{base.stem}-corr-{h.hexdigest()[:16]}.h5")
+    if path.exists():
+        return path
+    with h5py.File(base, "r") as f:
+        rgb, goals, eps, episode = f["rgb"][()], f["goal_rgb"][()], f["episodes"][()], f["episode"][()]
+        res = int(f.attrs["resolution"])
+    est = Estimator(Path(corr_run), res, what="--corr")
+    row = {int(e): i for i, e in enumerate(eps)}
+    goal_of = np.array([row[int(e)] for e in episode])
+    out = np.zeros(rgb.shape, np.float16)
+    for i in tqdm(range(0, len(rgb), batch), desc=f"estimate maps ({Path(corr_run).name})", unit="batch", file=sys.stderr):
+        out[i : i + batch] = est.estimate_batch(rgb[i : i + batch], goals[goal_of[i : i + batch]])
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    with h5py.File(tmp, "w") as f:
+        f.create_dataset("corr", data=out)
+    os.replace(tmp, path)
+    return path
+
+
 @dataclass
 class TrainData:
     """A dataset in RAM: every frame's RGB, correspondence, action; one goal image per episode."""
@@ -118,13 +151,17 @@ class TrainData:
     goal_pose: np.ndarray
 
     @classmethod
-    def load(cls, root: Path, smooth: int = 0) -> "TrainData":
+    def load(cls, root: Path, smooth: int = 0, corr: Path | str | None = None) -> "TrainData":
+        """``corr``: an estimator run whose maps replace the GT maps (``build_corr_cache``)."""
         import h5py
 
         path = build_cache(root)
         with h5py.File(path, "r") as h:
             d = {k: h[k][()] for k in ("rgb", "corr", "action", "episode", "frame", "goal_rgb", "episodes", "state", "goal_pose")}
             res = int(h.attrs["resolution"])
+        if corr:
+            with h5py.File(build_corr_cache(root, Path(corr)), "r") as h:
+                d["corr"] = h["corr"][()]
         row = {int(e): i for i, e in enumerate(d["episodes"])}
         goal_of = np.array([row[int(e)] for e in d["episode"]], dtype=np.int64)
         has_next = np.zeros(len(d["episode"]), dtype=bool)

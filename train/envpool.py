@@ -47,7 +47,12 @@ class EnvRunner:
 
         self.env = ServoNavEnv(**env_kwargs)
         self.cfg, self.seed = model_cfg, seed
-        self.source = CorrespondenceSource(smooth=smooth)
+        self.source = CorrespondenceSource.for_model(model_cfg)
+        self.source.smooth = smooth
+        if self.source.estimate == "corr":  # the estimator runs here, in the env worker, on one thread
+            import torch
+
+            torch.set_num_threads(1)
         # the expert's action at every stored frame (the finetune's --oracle-margin loss)
         self.oracle = Oracle() if oracle_labels else None
 
@@ -61,6 +66,7 @@ class EnvRunner:
         return out
 
     def reset(self, episode_index: int):
+        self.source.reset()
         rng = np.random.default_rng([self.seed, 7, episode_index])
         obs, info = self.env.reset(options={"episode": self.env.sample_episode(rng)})
         if self.oracle is not None:

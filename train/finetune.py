@@ -104,7 +104,9 @@ def run(cfg: FinetuneConfig) -> Path:
         from lvs.sources import CorrespondenceSource
 
         q.eval()
-        policy = PolicyController(q, CorrespondenceSource(smooth=smooth), seed=cfg.seed, device=cfg.device, name="dqn")
+        source = CorrespondenceSource.for_model(mcfg)
+        source.smooth = smooth
+        policy = PolicyController(q, source, seed=cfg.seed, device=cfg.device, name="dqn")
         s = summarize(run_episodes(eval_env, policy, val.episodes))
         set_train_mode()
         r = {k: s[k] for k in ("success_rate", "success_rate_short", "success_rate_long", "spl", "collision_rate", "steps")}

@@ -18,7 +18,7 @@ class PolicyController:
     def __init__(self, net, source: CorrespondenceSource | None = None, seed: int = 0, device: str = "cpu",
                  name: str = "policy"):
         self.net, self.cfg = net, net.cfg
-        self.source = source or CorrespondenceSource(smooth=self.cfg.smooth)
+        self.source = source or CorrespondenceSource.for_model(self.cfg)
         self.seed, self.device, self.name = seed, device, name
         self._values = np.zeros(self.cfg.num_actions, dtype=np.float32)
         self._cmap = None
@@ -33,6 +33,7 @@ class PolicyController:
 
         run_dir = Path(run_dir)
         ctrl = cls(load_model(run_dir, device, what="method"), source, seed, device)
+        ctrl.source.load(ctrl.resolution)  # a learned estimator of another resolution fails here
         tag = ctrl.source.tag
         base = run_dir.name if run_dir.name != "best" else f"{run_dir.parent.name}-best"  # a finetune run's best/
         ctrl.name = base + (f"@{tag}" if tag else "")

@@ -82,8 +82,8 @@ def run(cfg: PretrainConfig) -> Path:
         step = int(checkpoints.load(ck, opt, {"model": model})["step"])
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": mcfg.to_dict()})
 
-    data = TrainData.load(cfg.dataset, smooth=mcfg.smooth)
-    val = TrainData.load(cfg.val, smooth=mcfg.smooth) if cfg.val else None
+    data = TrainData.load(cfg.dataset, smooth=mcfg.smooth, corr=mcfg.corr)  # --corr: the estimator's maps
+    val = TrainData.load(cfg.val, smooth=mcfg.smooth, corr=mcfg.corr) if cfg.val else None
     pool = data.indices(mcfg.name)
     vframes = None
     if val is not None:

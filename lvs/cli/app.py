@@ -23,6 +23,7 @@ from train.configs import FinetuneConfig as FT
 from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
 from train.configs import doc
+from train.corrtrain import CorrTrainConfig as C
 
 app = typer.Typer(
     name="lvs",
@@ -146,9 +147,9 @@ def pretrain(
     dataset: Annotated[Path, typer.Option(help=doc(P, "dataset"))],
     model: Annotated[str, typer.Option(help=doc(M, "name"))] = M.name,
     out: Annotated[Optional[Path], typer.Option(help="Run folder (rerun the same command to resume). Default: runs/pretrain-{model}.")] = None,
-    steps: Annotated[int, typer.Option(help=doc(P, "steps"))] = P.steps,
-    batch_size: Annotated[int, typer.Option(help=doc(P, "batch_size"))] = P.batch_size,
-    lr: Annotated[float, typer.Option(help=doc(P, "lr"))] = P.lr,
+    steps: Annotated[Optional[int], typer.Option(help=doc(P, "steps") + f" Default {P.steps}; corr {C.steps}.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help=doc(P, "batch_size") + f" Default {P.batch_size}; corr {C.batch_size}.")] = None,
+    lr: Annotated[Optional[float], typer.Option(help=doc(P, "lr") + f" Default {P.lr:g}; corr {C.lr:g} (AdamW).")] = None,
     lr_schedule: Annotated[str, typer.Option(help=doc(P, "lr_schedule"))] = P.lr_schedule,
     val: Annotated[Optional[Path], typer.Option(help=doc(P, "val"))] = None,
     device: Annotated[str, typer.Option(help=doc(P, "device"))] = P.device,
@@ -161,9 +162,19 @@ def pretrain(
     coords: Annotated[bool, typer.Option(help=doc(M, "coords"))] = M.coords,
     head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
     head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
+    corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
 ) -> None:
-    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB. Rerun the same command to resume after an interruption."""
-    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, head_hidden=head_hidden, head_dropout=head_dropout)
+    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""
+    if model == "corr":
+        from train.corrtrain import run as run_corr
+
+        typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=steps or C.steps, batch_size=batch_size or C.batch_size,
+                                  lr=lr or C.lr, val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
+                                  checkpoint_every=checkpoint_every))))
+        return
+    steps, batch_size, lr = steps or P.steps, batch_size or P.batch_size, lr or P.lr
+    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, head_hidden=head_hidden, head_dropout=head_dropout,
+             corr=str(corr) if corr else None)
     cfg = P(dataset=dataset, model=mcfg, out=out or Path("runs") / f"pretrain-{model}", steps=steps, batch_size=batch_size,
             lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
             checkpoint_every=checkpoint_every)
@@ -199,6 +210,7 @@ def finetune(
     dueling: Annotated[bool, typer.Option(help=doc(FT, "dueling"))] = FT.dueling,
     oracle_margin: Annotated[float, typer.Option(help=doc(FT, "oracle_margin"))] = FT.oracle_margin,
     smooth: Annotated[Optional[int], typer.Option(help=doc(FT, "smooth"))] = None,
+    corr: Annotated[Optional[Path], typer.Option(help=doc(FT, "corr"))] = None,
     eval_every: Annotated[int, typer.Option(help=doc(FT, "eval_every"))] = FT.eval_every,
     eval_episodes: Annotated[Optional[int], typer.Option(help=doc(FT, "eval_episodes"))] = None,
     checkpoint_every: Annotated[int, typer.Option(help=doc(FT, "checkpoint_every"))] = FT.checkpoint_every,
@@ -229,11 +241,12 @@ _IBVS_DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
 _METHOD_HELP = (
     "Method, repeatable. oracle; ibvs (= ibvs-gt4-gtdepth); "
     + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
+    + ", ibvs-corr:CORR_RUN-DEPTH (the learned estimator's features)"
     + ", each optionally followed by IBVS options @continuous (a continuous step instead of the nearest "
     "action), @gainG, @stopPX2 (stop below this mean squared feature error, px^2 at 256x256), @marginPX "
     "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
-    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, and @mirror (test-time mirror augmentation) "
+    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
 )
 
@@ -249,7 +262,7 @@ def evaluate(
     video: Annotated[int, typer.Option(help="Record the first N episodes of every method as videos/METHOD.mp4: current view, goal view, coloured correspondence and the action values (the paper's Figure 1).")] = 0,
     suite: Annotated[
         Optional[str],
-        typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given); the paper's figures are printed beside ours."),
+        typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given), corr (correspondence estimators against the GT map: dis, sift and each --method corr:CORR_RUN); the paper's figures are printed beside ours."),
     ] = None,
 ) -> None:
     """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""

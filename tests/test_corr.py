@@ -1,0 +1,175 @@
+"""The learned correspondence estimator: its contract, its training loop, the corr suite, the sources
+that use it (policy @corr:, IBVS corr:, the env's learned: map) and their bad input."""
+
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from lvs.corrnet import CorrConfig, Estimator, build, to_map
+from lvs.correspondence import estimate_errors, finish_errors, pooled
+from train.corrtrain import CorrTrainConfig, batch, loss_terms, run
+from train.data import TrainData
+
+
+def cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def corr_run(tiny_datasets, tiny_val, tmp_path_factory):
+    train, _ = tiny_datasets
+    out = tmp_path_factory.mktemp("corr") / "corr"
+    run(CorrTrainConfig(dataset=train, out=out, steps=6, batch_size=4, val=tiny_val, eval_every=3, checkpoint_every=3,
+                        val_pairs=8))
+    return out
+
+
+def test_errors_of_the_gt_map_against_itself_and_of_an_empty_map(tiny_datasets):
+    data = TrainData.load(tiny_datasets[0])
+    gt = data.corr[:8].astype(np.float32)
+    same = finish_errors([estimate_errors(gt, gt)])
+    assert same["epe_px"] == 0 and same["valid_iou"] == 1 and same["pooled16_epe_px"] == 0 and same["within_1px"] == 1
+    empty = finish_errors([estimate_errors(np.zeros_like(gt), gt)])
+    assert empty["coverage"] == 0 and empty["valid_iou"] == 0
+    # the pooled error of an empty map is the mean pooled GT offset: what a policy would miss
+    pg = pooled(gt)
+    cells = pg[..., 2] > 0
+    assert empty["pooled16_epe_px"] == pytest.approx(float(np.hypot(pg[..., 0], pg[..., 1])[cells].mean()), rel=1e-5)
+
+
+def test_map_follows_the_contract_and_goal_caching_changes_nothing(corr_run, tiny_datasets):
+    data = TrainData.load(tiny_datasets[0])
+    est = Estimator(corr_run, data.resolution)
+    rgb, goal = data.rgb[:3], data.goal_rgb[data.goal_of[:3]]
+    maps = est.estimate_batch(rgb, goal)
+    assert maps.shape == (3, data.resolution, data.resolution, 3) and maps.dtype == np.float32
+    invalid = maps[..., 2] < 0.5
+    assert set(np.unique(maps[..., 2])) <= {0.0, 1.0}
+    assert np.all(maps[..., :2][invalid] == 0)
+    one = np.stack([est.estimate(r, g) for r, g in zip(rgb, goal)])  # goal features cached within an episode
+    np.testing.assert_allclose(one, maps, atol=1e-3)
+
+
+def test_training_lowers_the_end_point_error_on_a_fixed_batch(tiny_datasets):
+    data = TrainData.load(tiny_datasets[0])
+    torch.manual_seed(0)
+    net = build(CorrConfig(resolution=data.resolution))
+    idx = np.arange(0, len(data), max(1, len(data) // 8))[:8]
+    cur, goal, gt = batch(data, idx, None, "cpu")
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    epe = []
+    for _ in range(60):
+        terms = loss_terms(net(cur, goal), gt, 5.0)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        epe.append(float(terms["epe"]))
+    assert np.mean(epe[-5:]) < 0.6 * np.mean(epe[:3])
+
+
+def test_mirror_augmentation_keeps_the_labels_consistent(tiny_datasets):
+    data = TrainData.load(tiny_datasets[0])
+    idx = np.arange(4)
+    rng = np.random.default_rng(0)
+    cur, goal, gt = batch(data, idx, rng, "cpu")
+    ref_gt = torch.from_numpy(data.corr[idx].astype(np.float32)).permute(0, 3, 1, 2)
+    for i in range(4):  # every sample is either the label itself or its mirror image with du negated
+        mirrored = ref_gt[i].flip(2) * torch.tensor([-1.0, 1.0, 1.0])[:, None, None]
+        assert torch.equal(gt[i], ref_gt[i]) or torch.equal(gt[i], mirrored)
+
+
+def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val):
+    cfg = json.loads((corr_run / "config.json").read_text())
+    assert cfg["kind"] == "lvs-corr" and cfg["model"]["resolution"] == 64 and cfg["val_split"] == "val"
+    assert (corr_run / "best" / "model.safetensors").exists() and (corr_run / "model.safetensors").exists()
+    rows = [json.loads(r) for r in (corr_run / "metrics.jsonl").read_text().splitlines()]
+    assert any("val_pooled16_epe_px" in r for r in rows)
+    # a rerun with more steps resumes from step 6
+    run(CorrTrainConfig(dataset=tiny_datasets[0], out=corr_run, steps=7, batch_size=4, val=tiny_val, eval_every=3,
+                        checkpoint_every=3, val_pairs=8))
+    steps = [json.loads(r)["step"] for r in (corr_run / "metrics.jsonl").read_text().splitlines()]
+    assert steps.count(6) >= 1 and max(steps) == 7
+
+
+def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_datasets, tmp_path):
+    _, test = tiny_datasets
+    r = cli("eval", "--suite", "corr", "--dataset", test, "--out", tmp_path / "ev", "--method", f"corr:{corr_run}")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert list(res["methods"]) == ["dis", "sift", f"corr:{corr_run}"] and res["suite"] == "corr"
+    for m in res["methods"].values():
+        assert 0 <= m["valid_iou"] <= 1 and m["ms_per_pair"] > 0 and m["pooled16_epe_px"] >= 0
+    assert (tmp_path / "ev" / "corr_examples.png").exists()
+
+
+def test_policy_and_ibvs_run_on_the_estimated_map(corr_run, tiny_datasets, tmp_path):
+    from lvs.dataset import load_episodes
+    from lvs.rollout import run_episode
+    from eval.runner import make_controller
+    from lvs.env import ServoNavEnv
+
+    _, test = tiny_datasets
+    eset = load_episodes(test, 1)
+    env = ServoNavEnv(scenes=eset.scenes, resolution=64, max_steps=5)
+    ibvs = make_controller(f"ibvs-corr:{corr_run}-gtdepth", 64)
+    rec = run_episode(env, ibvs, eset.episodes[0])
+    assert rec.steps >= 1
+    env.close()
+    e = gym.make("lvs/ServoNav-v0", resolution=64, correspondence=f"learned:{corr_run}")
+    obs, info = e.reset(seed=0)
+    assert obs["correspondence"].shape == (64, 64, 3) and info["correspondence_gt"].shape == (64, 64, 3)
+    assert e.observation_space.contains(obs)
+    e.close()
+
+
+def test_bad_estimators_are_one_line_and_exit_2(corr_run, tiny_datasets, tmp_path):
+    train, test = tiny_datasets
+    pre = tmp_path / "pre"
+    assert cli("pretrain", "--dataset", train, "--model", "lvs", "--out", pre, "--steps", 2).returncode == 0
+    for method in (f"{pre}@corr:{pre}", f"ibvs-corr:{pre}-gtdepth"):  # a policy run is not an estimator
+        r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", method, "--episodes", 1)
+        assert r.returncode == 2 and "not a correspondence estimator" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    cfg = json.loads((corr_run / "config.json").read_text())
+    other = tmp_path / "corr128"
+    other.mkdir()
+    cfg["model"]["resolution"] = 128
+    (other / "config.json").write_text(json.dumps(cfg))
+    (other / "model.safetensors").write_bytes((corr_run / "model.safetensors").read_bytes())
+    r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
+    assert r.returncode == 2 and "trained at 128x128" in r.stderr
+    cfg["model"]["resolution"] = 64
+    (other / "config.json").write_text(json.dumps(cfg))
+    (other / "model.safetensors").write_bytes(b"not a safetensors file")
+    r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
+    assert r.returncode == 2 and "corrupt" in r.stderr and not (tmp_path / "e").exists()
+    with pytest.raises(Exception, match="not a correspondence estimator"):
+        gym.make("lvs/ServoNav-v0", resolution=64, correspondence=f"learned:{pre}")
+    r = cli("pretrain", "--dataset", test, "--model", "corr", "--out", tmp_path / "c")
+    assert r.returncode == 2 and "train split" in r.stderr
+
+
+def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets, tiny_val, tmp_path):
+    from train.policy import PolicyController
+
+    train, test = tiny_datasets
+    pre = tmp_path / "pre-corr"
+    r = cli("pretrain", "--dataset", train, "--model", "lvs", "--corr", corr_run, "--out", pre, "--steps", 3, "--val", tiny_val)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((pre / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
+    est, gt = TrainData.load(train, corr=corr_run), TrainData.load(train)  # the maps it trained on are the estimator's
+    ref = Estimator(corr_run, 64).estimate_batch(gt.rgb[:2], gt.goal_rgb[gt.goal_of[:2]])
+    np.testing.assert_allclose(est.corr[:2].astype(np.float32), ref, atol=0.06)  # stored as float16
+    assert not np.array_equal(est.corr, gt.corr)
+    assert PolicyController.from_run(pre).source.estimate == "corr"  # and it reads them at test time by default
+    ft = tmp_path / "ft"
+    r = cli("finetune", "--init", pre, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
+            "--scene", "textured_0000", "--workers", 1, "--no-compile", "--threads", 1, "--val", tiny_val, "--eval-every", 4)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((ft / "best" / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
+    r = cli("pretrain", "--dataset", train, "--model", "siamese", "--corr", corr_run, "--out", tmp_path / "s")
+    assert r.returncode == 2 and "--corr applies to --model lvs" in r.stderr and not (tmp_path / "s").exists()

@@ -1,0 +1,226 @@
+"""``lvs pretrain --model corr``: train the dense correspondence estimator (``lvs.corrnet``) on the
+exact GT maps of a train-split dataset, top to bottom.
+
+Loss, on every pixel the GT marks co-visible: the end-point error of the fine offsets (upsampled to
+H x W) plus half that of the coarse global match, plus ``valid_weight`` x the binary cross-entropy
+of the co-visibility logit against the GT valid mask on every pixel. Augmentation: left-right
+mirror of both images (the map flipped, ``du`` negated), a random colour-channel permutation of the
+pair (our test textures are unseen) and an independent contrast / brightness change per image.
+
+Validation every ``eval_every`` steps on a fixed subset of a val-split dataset's pairs: end-point
+error, validity IoU and the 16 x 16 pooled error (``lvs.correspondence.finish_errors``); ``best/``
+keeps the weights with the lowest pooled error on val. Same run-folder conventions as the other
+models: ``config.json``, ``model.safetensors``, ``metrics.jsonl``, ``tb/``, resumable checkpoints.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lvs.corrnet import CORR_KIND, CorrConfig
+from lvs.errors import Diverged, UserError
+
+
+@dataclass
+class CorrTrainConfig:
+    dataset: Path
+    """Training dataset (an `lvs datagen --split train` output): its GT maps are the labels."""
+    out: Path = Path("runs/corr")
+    """Run folder (rerun the same command to resume after an interruption)."""
+    model: CorrConfig = field(default_factory=CorrConfig)
+    """The estimator (its resolution is the dataset's)."""
+    steps: int = 4000
+    """Optimizer steps (a rerun with more steps extends the run)."""
+    batch_size: int = 16
+    """Image pairs per step."""
+    lr: float = 4e-4
+    """AdamW peak learning rate (linear warm-up over 100 steps, then cosine decay to 0)."""
+    valid_weight: float = 5.0
+    """Weight of the co-visibility cross-entropy beside the end-point error (px)."""
+    val: Path | None = None
+    """A val-split dataset for validation (a test split is refused)."""
+    val_pairs: int = 256
+    """Validation pairs (a fixed random subset of --val)."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    seed: int = 0
+    """Seed of initialisation, batches and augmentation."""
+    eval_every: int = 250
+    """Steps between validation passes."""
+    checkpoint_every: int = 250
+    """Steps between checkpoints."""
+    augment: bool = True
+    """Mirror and colour augmentation."""
+
+    def __post_init__(self):
+        from lvs.dataset import dataset_meta
+        from train.checks import check_device, not_test
+
+        self.dataset, self.out = Path(self.dataset), Path(self.out)
+        self.val = Path(self.val) if self.val else None
+        for name in ("steps", "batch_size", "val_pairs", "eval_every", "checkpoint_every"):
+            if getattr(self, name) <= 0:
+                raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if not (self.lr > 0 and self.valid_weight >= 0):
+            raise UserError("need --lr > 0 and --valid-weight >= 0")
+        check_device(self.device)
+        meta = dataset_meta(self.dataset)
+        res = int(meta["resolution"])
+        if meta["split"] != "train":
+            raise UserError(f"--dataset {self.dataset} is a {meta['split']}-split dataset; train the estimator on a train split "
+                            "(`lvs datagen --split train`) so that val and test scenes stay unseen")
+        if self.val is not None:
+            vmeta = dataset_meta(self.val)
+            if int(vmeta["resolution"]) != res:
+                raise UserError(f"--val {self.val} is {vmeta['resolution']}x{vmeta['resolution']} but --dataset is {res}x{res}; "
+                                "use datasets of one resolution")
+            not_test("--val", self.val, vmeta["split"])
+        self.model = CorrConfig.from_dict({**asdict(self.model), "resolution": res})
+
+    def identity(self) -> dict:
+        d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        for k in ("steps", "out", "device", "eval_every", "checkpoint_every"):
+            d.pop(k)
+        return d
+
+
+def lr_at(cfg: CorrTrainConfig, step: int) -> float:
+    warm = min(1.0, (step + 1) / 100)
+    return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+
+
+# --------------------------------------------------------------------------- batches
+
+
+def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str):
+    """Current images, goal images (B, 3, R, R) float and GT maps (B, 3, R, R) for frames ``idx``;
+    augmented when ``rng`` is given."""
+    import torch
+
+    cur = torch.from_numpy(data.rgb[idx]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+    goal = torch.from_numpy(data.goal_rgb[data.goal_of[idx]]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+    gt = torch.from_numpy(data.corr[idx].astype(np.float32)).permute(0, 3, 1, 2)
+    if rng is not None:
+        n = len(idx)
+        flip = torch.from_numpy(rng.random(n) < 0.5)[:, None, None, None]
+        gt_m = gt.flip(3)
+        gt_m[:, 0] = -gt_m[:, 0]
+        cur, goal, gt = (torch.where(flip, cur.flip(3), cur), torch.where(flip, goal.flip(3), goal), torch.where(flip, gt_m, gt))
+        perm = torch.from_numpy(np.stack([rng.permutation(3) for _ in range(n)]))[:, :, None, None].expand(-1, -1, *cur.shape[2:])
+        cur, goal = cur.gather(1, perm), goal.gather(1, perm)
+        for img in (cur, goal):
+            c = torch.from_numpy(rng.uniform(0.7, 1.3, n).astype(np.float32))[:, None, None, None]
+            b = torch.from_numpy(rng.uniform(-0.1, 0.1, n).astype(np.float32))[:, None, None, None]
+            img.mul_(c).add_(b).clamp_(-0.5, 0.5)
+    return cur.to(device), goal.to(device), gt.to(device)
+
+
+def loss_terms(out: dict, gt, valid_weight: float) -> dict:
+    import torch
+    import torch.nn.functional as Fn
+
+    r = gt.shape[-1]
+    valid = gt[:, 2:3]
+    n = valid.sum().clamp_min(1.0)
+
+    def epe(flow):
+        up = Fn.interpolate(flow, size=(r, r), mode="bilinear", align_corners=False)
+        return (torch.sqrt(((up - gt[:, :2]) ** 2).sum(1, keepdim=True) + 1e-6) * valid).sum() / n
+
+    logit = Fn.interpolate(out["valid_logit"], size=(r, r), mode="bilinear", align_corners=False)
+    fine, coarse = epe(out["flow"]), epe(out["coarse"])
+    bce = Fn.binary_cross_entropy_with_logits(logit, valid)
+    return {"loss": fine + 0.5 * coarse + valid_weight * bce, "epe": fine, "epe_coarse": coarse, "bce": bce}
+
+
+def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -> dict:
+    """Quality of the estimator's maps on ``frames`` of ``data`` (eval mode, no grad)."""
+    import torch
+
+    from lvs.corrnet import to_map
+    from lvs.correspondence import estimate_errors, finish_errors
+
+    net.eval()
+    acc = []
+    with torch.no_grad():
+        for i in range(0, len(frames), batch_size):
+            idx = frames[i : i + batch_size]
+            cur, goal, _ = batch(data, idx, None, device)
+            acc.append(estimate_errors(to_map(net(cur, goal), data.resolution), data.corr[idx].astype(np.float32)))
+    net.train()
+    return finish_errors(acc)
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def run(cfg: CorrTrainConfig) -> Path:
+    import torch
+    from tqdm import tqdm
+
+    from lvs.corrnet import build
+    from lvs.dataset import dataset_meta
+    from train.data import TrainData
+    from train.models import save_model
+    from train.rundir import Checkpoints, MetricsLog, prepare_run_dir, write_json_atomic
+
+    resuming = prepare_run_dir(cfg.out, CORR_KIND, cfg.identity(), "correspondence")
+    run_dir = cfg.out
+    full_cfg = {"kind": CORR_KIND, "identity": cfg.identity(), "steps": cfg.steps, "dataset_split": "train",
+                "val_split": dataset_meta(cfg.val)["split"] if cfg.val else None, "argv": sys.argv}
+    torch.manual_seed(cfg.seed)
+    net = build(cfg.model).to(cfg.device)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    checkpoints = Checkpoints(run_dir, "step")
+    ck = checkpoints.latest() if resuming else None
+    state = checkpoints.load(ck, opt, {"model": net}) if ck is not None else {"step": 0, "best": None}
+    step, best = int(state["step"]), state.get("best")
+    write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict()})
+
+    data = TrainData.load(cfg.dataset)
+    val = TrainData.load(cfg.val) if cfg.val else None
+    vframes = None
+    if val is not None:
+        vframes = np.sort(np.random.default_rng(1234).choice(len(val), size=min(cfg.val_pairs, len(val)), replace=False))
+    log = MetricsLog(run_dir, "step", step if ck is not None else None)
+    bar = tqdm(total=cfg.steps, initial=step, desc="pretrain corr", unit="step", file=sys.stderr, dynamic_ncols=True)
+    net.train()
+    try:
+        while step < cfg.steps:
+            rng = np.random.default_rng([cfg.seed, step])  # the batch of step s is fixed: resume-exact
+            idx = rng.choice(len(data), size=cfg.batch_size, replace=False)
+            cur, goal, gt = batch(data, idx, rng if cfg.augment else None, cfg.device)
+            terms = loss_terms(net(cur, goal), gt, cfg.valid_weight)
+            loss = terms["loss"]
+            if not math.isfinite(loss.item()):
+                raise Diverged(f"loss became {loss.item()} at step {step + 1}; the last checkpoint in {run_dir} is kept")
+            for group in opt.param_groups:
+                group["lr"] = lr_at(cfg, step)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % 10 == 0 or step == cfg.steps:
+                row = {k: float(v.detach()) for k, v in terms.items()}
+                log({"step": step, **row, "lr": lr_at(cfg, step - 1)})
+                bar.set_postfix(epe=f"{row['epe']:.2f}", bce=f"{row['bce']:.3f}")
+            if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
+                ev = evaluate(net, val, vframes, cfg.device)
+                log({"step": step, **{f"val_{k}": v for k, v in ev.items() if k != "pairs"}})
+                bar.set_postfix(val_epe=f"{ev['epe_px']:.2f}", val_pooled=f"{ev['pooled16_epe_px']:.2f}", val_iou=f"{ev['valid_iou']:.2f}")
+                if best is None or ev["pooled16_epe_px"] < best["pooled16_epe_px"]:
+                    best = {"step": step, "pooled16_epe_px": ev["pooled16_epe_px"]}
+                    save_model(net, run_dir / "best", {**full_cfg, "chosen_on": "val pooled16_epe_px", "step": step})
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                checkpoints.save(step, net, opt, {"step": step, "best": best}, full_cfg)
+    finally:
+        bar.close()
+        log.close()
+    return run_dir
