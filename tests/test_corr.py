@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from lvs.corrnet import CorrConfig, Estimator, build, to_map
+from lvs.corrnet import CorrConfig, Estimator, build
 from lvs.correspondence import estimate_errors, finish_errors, pooled
 from train.corrtrain import CorrTrainConfig, batch, loss_terms, run
 from train.data import TrainData
