@@ -190,3 +190,74 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
     out["paper_50k_updates_hours"] = round(50000 * per_update_s / 3600, 2)
     out["paper_50k_updates_hours_float32"] = round(50000 * max(out[f"update_ms_{resolution}_float32"] / 1e3, step_med) / 3600, 2)
     return out
+
+
+def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> dict:
+    """The correspondence estimator (``lvs.corrnet``, default size; timing does not depend on the
+    weights, so a freshly initialised one is saved and loaded): training ms per step at its batch;
+    inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
+    image's features are kept for the episode) and at batch 128; the lvs policy's ms at batch 1;
+    estimator + policy per servo step; and the finetune collector's env steps/s (2 workers) with
+    the estimator in the env workers beside the GT map, measured in this one run."""
+    import tempfile
+    from pathlib import Path
+
+    import torch
+
+    from lvs.corrnet import CorrConfig, Estimator, build
+    from lvs.scenes import default_scene_ids
+    from train.configs import FinetuneConfig, ModelConfig
+    from train.corrtrain import CorrTrainConfig, loss_terms
+    from train.models import build_model, save_model
+
+    def median_ms(fn, n=reps):
+        fn()
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times) * 1e3)
+
+    bs = CorrTrainConfig.batch_size
+    torch.manual_seed(0)
+    net = build(CorrConfig(resolution=resolution))
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    a, b = torch.rand(bs, 3, resolution, resolution) - 0.5, torch.rand(bs, 3, resolution, resolution) - 0.5
+    gt = torch.cat([torch.randn(bs, 2, resolution, resolution) * 10, (torch.rand(bs, 1, resolution, resolution) > 0.7).float()], 1)
+
+    def train_step():
+        loss = loss_terms(net(a, b), gt, 5.0)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    out = {"batch": bs, f"train_step_ms_{resolution}": round(median_ms(train_step), 1)}
+    rng = np.random.default_rng(0)
+    imgs = rng.integers(0, 256, (129, resolution, resolution, 3), dtype=np.uint8)
+    with tempfile.TemporaryDirectory() as tmp:
+        save_model(net, Path(tmp), {"kind": "lvs-corr"})
+        est = Estimator(Path(tmp), resolution)
+        k = iter(range(10**9))
+        out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 20), 2)
+        out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 20), 2)
+        out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
+        policy = build_model(ModelConfig(resolution=resolution)).eval()
+        x = torch.zeros(1, 3, resolution, resolution)
+        with torch.inference_mode():
+            out["policy_ms_batch1"] = round(median_ms(lambda: policy(x), 50), 2)
+
+        def servo_step():
+            m = est.estimate(imgs[next(k) % 128], imgs[128])
+            with torch.inference_mode():
+                policy(torch.from_numpy(m).permute(2, 0, 1)[None] / resolution)
+
+        out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 30), 2)
+        out["servo_hz"] = round(1000.0 / out["servo_step_ms_estimator_plus_policy"], 1)
+        for label, corr in (("gt_map", None), ("estimator", tmp)):
+            cfg = FinetuneConfig(out="/nonexistent", model="lvs", resolution=resolution, max_steps=50,
+                                 scenes=[default_scene_ids("train")[0]], corr=corr)
+            out[f"collector_env_steps_per_s_2_workers_{label}"] = round(
+                _collector_steps_per_s(cfg, resolution, 2, seconds, lambda arrays: int(rng.integers(7))), 1)
+    out["collector_estimator_over_gt"] = round(out["collector_env_steps_per_s_2_workers_estimator"] / out["collector_env_steps_per_s_2_workers_gt_map"], 3)
+    return out

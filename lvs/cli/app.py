@@ -82,7 +82,7 @@ def benchmark(
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
 ) -> None:
-    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates."""
+    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."""
     from lvs.bench import bench_env, bench_world
 
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
@@ -96,9 +96,10 @@ def benchmark(
         from train.bench import bench_pretrain
 
         res["pretrain"] = bench_pretrain(None)
-    from train.bench import bench_finetune
+    from train.bench import bench_corr, bench_finetune
 
     res["finetune"] = bench_finetune(seconds=max(seconds, 3.0))
+    res["corr"] = bench_corr(seconds=max(seconds, 3.0))
     text = json.dumps(res, indent=2)
     typer.echo(text)
     if out is not None:
