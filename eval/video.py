@@ -1,5 +1,6 @@
 """Episode videos in the style of the paper's Figure 1: the current view, the goal view, the
-coloured correspondence map the policy saw, and its 7 action values, one frame per step.
+coloured correspondence map the policy saw (when it was estimated from the images, the GT map
+beside it), and its 7 action values, one frame per step.
 
 Frames come from the one rollout loop's ``on_step`` hook; the MP4 (H.264) is written with PyAV,
 which LeRobot already installs.
@@ -51,11 +52,16 @@ def _bars(values: np.ndarray, action) -> np.ndarray:
     return p
 
 
-def frame(obs: dict, values: np.ndarray, action: int, caption: str, cmap: np.ndarray | None = None) -> np.ndarray:
-    """One video frame: current | goal | correspondence | action values, with a caption strip."""
+def frame(obs: dict, values: np.ndarray, action: int, caption: str, cmap: np.ndarray | None = None,
+          estimated: bool = False) -> np.ndarray:
+    """One video frame: current | goal | correspondence | action values, with a caption strip; with
+    ``estimated`` the map the policy estimated from the images, then the GT map beside it."""
     cm = obs["correspondence"] if cmap is None else cmap
-    row = np.concatenate([_panel(obs["rgb"], "current view"), _panel(obs["goal_rgb"], "goal view"),
-                          _panel(colorize(cm), "correspondence"), _bars(values, action)], 1)
+    maps = [_panel(colorize(cm), "estimated from RGB" if estimated else "correspondence")]
+    if estimated:
+        maps.append(_panel(colorize(obs["correspondence"]), "GT map (not used)"))
+    row = np.concatenate([_panel(obs["rgb"], "current view"), _panel(obs["goal_rgb"], "goal view"), *maps,
+                          _bars(values, action)], 1)
     strip = np.zeros((20, row.shape[1], 3), np.uint8)
     cv2.putText(strip, caption, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
     return np.concatenate([row, strip], 0)
@@ -76,7 +82,8 @@ class EpisodeRecorder:
         cap = f"{self.caption}  step {info['steps'] + 1}  d_polar {d:.2f}"
         if terminated or truncated:
             cap += "  SUCCESS" if next_info["success"] else ("  COLLISION" if next_info["collision"] else "  TIME OUT")
-        self.frames.append(frame(obs, values, action, cap, cmap))
+        estimated = getattr(getattr(controller, "source", None), "estimate", "gt") != "gt"
+        self.frames.append(frame(obs, values, action, cap, cmap, estimated))
 
     def end_episode(self) -> None:
         if self.frames:  # hold the last frame for a second
