@@ -84,7 +84,8 @@ def run(cfg) -> dict:
     if len(frames) > MAX_FRAMES:
         frames = np.sort(np.random.default_rng(cfg.seed).choice(frames, MAX_FRAMES, replace=False))
     results = {"suite": "corr", "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
-               "dataset_id": dataset_id(cfg.dataset), "resolution": data.resolution, "frames": int(len(frames)), "methods": {}}
+               "dataset_id": dataset_id(cfg.dataset), "resolution": data.resolution, "frames": int(len(frames)),
+               "episodes": int(len(np.unique(data.episode[frames]))), "methods": {}}
     examples = frames[np.linspace(0, len(frames) - 1, 4).astype(int)]
     tiles: dict[str, list] = {"rgb": [data.rgb[i] for i in examples], "goal": [data.goal_rgb[data.goal_of[i]] for i in examples],
                               "GT": [colorize(data.corr[i].astype(np.float32)) for i in examples]}
@@ -109,15 +110,21 @@ def run(cfg) -> dict:
     return results
 
 
+def table_rows(results: dict) -> list[list[str]]:
+    """The suite's table, header first (also the results page's)."""
+    rows = [["method", "EPE px (mean / median)", "<1 / <3 / <5 px", "valid IoU", "coverage", "precision", "16x16 pooled EPE px", "ms / pair"]]
+    for m, r in results["methods"].items():
+        rows.append([m, f"{r['epe_px']:.2f} / {r['epe_median_px']:.2f}", f"{100 * r['within_1px']:.0f} / {100 * r['within_3px']:.0f} / "
+                     f"{100 * r['within_5px']:.0f}%", f"{r['valid_iou']:.3f}", f"{r['coverage']:.3f}", f"{r['precision']:.3f}",
+                     f"{r['pooled16_epe_px']:.2f}", f"{r['ms_per_pair']:.1f}"])
+    return rows
+
+
 def markdown(results: dict) -> str:
+    rows = table_rows(results)
     lines = [f"Correspondence from RGB alone on {results['frames']} frames of `{results['dataset']}` "
              f"({results['split']} split, {results['resolution']}x{results['resolution']}).", "",
-             "| method | EPE px (mean / median) | <1 / <3 / <5 px | valid IoU | coverage | precision | 16x16 pooled EPE px | ms / pair |",
-             "|---|---|---|---|---|---|---|---|"]
-    for m, r in results["methods"].items():
-        lines.append(f"| {m} | {r['epe_px']:.2f} / {r['epe_median_px']:.2f} | {100 * r['within_1px']:.0f} / {100 * r['within_3px']:.0f} / "
-                     f"{100 * r['within_5px']:.0f}% | {r['valid_iou']:.3f} | {r['coverage']:.3f} | {r['precision']:.3f} | "
-                     f"{r['pooled16_epe_px']:.2f} | {r['ms_per_pair']:.1f} |")
+             "| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(rows[0])] + ["| " + " | ".join(r) + " |" for r in rows[1:]]
     return "\n".join(lines) + "\n"
 
 

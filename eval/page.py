@@ -29,7 +29,8 @@ from lvs.errors import UserError
 
 RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
-                "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage"}
+                "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage",
+                "corr": "Correspondence from RGB alone (against the GT map)"}
 
 
 @dataclass
@@ -262,7 +263,12 @@ def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Pa
                             "standard deviation across training seeds."))
     for p, r in evals:
         blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name})"))
-        blocks.append(("table", eval_table(r)))
+        if r.get("suite") == "corr":
+            from eval.corrsuite import table_rows
+
+            blocks.append(("table", table_rows(r)))
+        else:
+            blocks.append(("table", eval_table(r)))
         dst = out / "assets" / p.name
         for f in sorted(p.glob("*.png")):
             dst.mkdir(parents=True, exist_ok=True)

@@ -105,6 +105,10 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
     for m in res["methods"].values():
         assert 0 <= m["valid_iou"] <= 1 and m["ms_per_pair"] > 0 and m["pooled16_epe_px"] >= 0
     assert (tmp_path / "ev" / "corr_examples.png").exists()
+    r = cli("report", "page", tmp_path / "ev", "--out", tmp_path / "report")  # the results page shows the table
+    assert r.returncode == 0, r.stderr
+    page = (tmp_path / "report" / "README.md").read_text()
+    assert "Correspondence from RGB alone" in page and "16x16 pooled EPE px" in page and "corr_examples.png" in page
 
 
 def test_policy_and_ibvs_run_on_the_estimated_map(corr_run, tiny_datasets, tmp_path):

@@ -42,6 +42,7 @@ class Scale:
     noise: bool = True
     extra: tuple = ()  # further arguments of every finetune (tiny runs)
     eval_every: int = 1000
+    corr_steps: int = 4000  # the correspondence estimator (images only: 0 skips that part)
 
 
 SCALES = {
@@ -52,7 +53,7 @@ SCALES = {
                      finetune_steps=2000, rewards=(), noise=False),
     # 3 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
-                   seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10,
+                   seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10, corr_steps=3,
                    extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile")),
 }
 
@@ -80,6 +81,25 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                                       "--checkpoint-every", s.eval_every, *opt, *s.extra]))
     ev = out / "eval"
     m = lambda paths: [x for p in paths for x in ("--method", p)]
+    rgb: list = []  # images only: the estimator, the policy trained on its maps, and the table
+    if s.corr_steps:
+        corr = r / "corr" / "best"  # the estimator's weights chosen on val
+        steps.append(("pretrain-corr", ["pretrain", "--model", "corr", "--dataset", ds["train"], "--val", ds["val"], "--out", r / "corr",
+                                        "--steps", s.corr_steps, "--eval-every", max(s.corr_steps // 16, 1),
+                                        "--checkpoint-every", max(s.corr_steps // 16, 1)]))
+        steps.append(("eval-corr", ["eval", "--suite", "corr", "--dataset", ds["test"], "--out", ev / "corr", "--method", f"corr:{corr}"]))
+        for seed in s.seeds:
+            steps.append((f"pretrain-lvs-rgb-s{seed}", ["pretrain", "--dataset", ds["train"], "--val", ds["val"], "--model", "lvs",
+                                                        "--corr", corr, "--out", pre("lvs-rgb", seed), "--steps", s.pretrain_steps,
+                                                        "--seed", seed, "--eval-every", max(s.pretrain_steps // 15, 1)]))
+            steps.append((f"finetune-lvs-rgb-s{seed}", ["finetune", "--init", pre("lvs-rgb", seed), "--out", ft("lvs-rgb", seed), "--val",
+                                                        ds["val"], "--steps", s.finetune_steps, "--seed", seed, "--eval-every",
+                                                        s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+        rgb = [ft("lvs-rgb", k) for k in s.seeds] + [pre("lvs-rgb", k) for k in s.seeds]
+        steps.append(("eval-rgb", ["eval", "--dataset", ds["test"], "--out", ev / "rgb", "--video", 2,
+                                   *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
+                                   *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),
+                                   *m([ft("lvs", k) / "best" for k in s.seeds]), "--method", f"ibvs-corr:{corr}-gtdepth"]))
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
@@ -94,8 +114,9 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         snaps = [ft("lvs", k) / "evals" / f"update-{u:07d}" for u in range(0, s.finetune_steps + 1, s.eval_every)]
         steps.append((f"eval-curves-s{k}", ["eval", "--dataset", ds["test"], "--out", ev / f"curves-s{k}", *m(snaps)]))
     runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
-                                                                          for k in s.seeds]
-    evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds))]
+                                                                          for k in s.seeds] + rgb
+    evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
+                              *(("rgb",) if s.corr_steps else ()))]
     steps.append(("report", ["report", "page", *evals, *runs, "--out", out / "report", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
