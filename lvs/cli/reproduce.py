@@ -98,8 +98,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         rgb = [ft("lvs-rgb", k) for k in s.seeds] + [pre("lvs-rgb", k) for k in s.seeds]
         steps.append(("eval-rgb", ["eval", "--dataset", ds["test"], "--out", ev / "rgb", "--video", 2,
                                    *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
-                                   *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),
-                                   *m([ft("lvs", k) / "best" for k in s.seeds]), "--method", f"ibvs-corr:{corr}-gtdepth"]))
+                                   *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
+                                   "--method", f"ibvs-corr:{corr}-gtdepth"]))  # (the same policies on the GT map: table3)
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
