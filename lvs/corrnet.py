@@ -174,8 +174,9 @@ def _modules():
             r = self.cfg.radius
             k = (2 * r + 1) ** 2
             # PWC-Net's cost volume: the current feature against the warped goal features around it
-            win = Fn.unfold(warped, 2 * r + 1, padding=r).reshape(b, -1, k, h4 * w4)  # (B, c, k, hw)
-            cost = (win * f1.flatten(2)[:, :, None]).sum(1).reshape(b, k, h4, w4) / math.sqrt(f1.shape[1])
+            pad = Fn.pad(warped, (r, r, r, r))  # window (dy, dx) of pixel (y, x) = pad[y + r + dy, x + r + dx]
+            cost = torch.stack([(pad[:, :, i : i + h4, j : j + w4] * f1).sum(1) for i in range(2 * r + 1) for j in range(2 * r + 1)],
+                               1) / math.sqrt(f1.shape[1])  # (B, k, h4, w4)
             conf4 = Fn.interpolate(conf, size=(h4, w4), mode="bilinear", align_corners=False)
             inside = ((tgt[..., 0] >= -0.5) & (tgt[..., 0] < w4 - 0.5) & (tgt[..., 1] >= -0.5) & (tgt[..., 1] < h4 - 0.5))
             feats = torch.cat([cost, up / self.cfg.resolution, f1, conf4, inside[:, None].to(up.dtype)], 1)

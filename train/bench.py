@@ -232,15 +232,15 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         loss.backward()
         opt.step()
 
-    out = {"batch": bs, f"train_step_ms_{resolution}": round(median_ms(train_step), 1)}
+    out: dict = {"batch": bs}
     rng = np.random.default_rng(0)
     imgs = rng.integers(0, 256, (129, resolution, resolution, 3), dtype=np.uint8)
     with tempfile.TemporaryDirectory() as tmp:
         save_model(net, Path(tmp), {"kind": "lvs-corr"})
         est = Estimator(Path(tmp), resolution)
         k = iter(range(10**9))
-        out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 20), 2)
-        out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 20), 2)
+        out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 50), 2)
+        out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
         out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         policy = build_model(ModelConfig(resolution=resolution)).eval()
         x = torch.zeros(1, 3, resolution, resolution)
@@ -252,8 +252,9 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             with torch.inference_mode():
                 policy(torch.from_numpy(m).permute(2, 0, 1)[None] / resolution)
 
-        out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 30), 2)
+        out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 50), 2)
         out["servo_hz"] = round(1000.0 / out["servo_step_ms_estimator_plus_policy"], 1)
+        out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures
         for label, corr in (("gt_map", None), ("estimator", tmp)):
             cfg = FinetuneConfig(out="/nonexistent", model="lvs", resolution=resolution, max_steps=50,
                                  scenes=[default_scene_ids("train")[0]], corr=corr)
