@@ -68,7 +68,7 @@ def test_training_lowers_the_end_point_error_on_a_fixed_batch(tiny_datasets):
         opt.zero_grad()
         terms["loss"].backward()
         opt.step()
-        epe.append(float(terms["epe"]))
+        epe.append(terms["epe"].item())
     assert np.mean(epe[-5:]) < 0.6 * np.mean(epe[:3])
 
 
