@@ -12,13 +12,13 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
     demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and a policy pretrained on its maps), and an evaluation against the oracle and IBVS on the held-out test episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
+    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), and an evaluation against the oracle and IBVS on the held-out test episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
     from datagen.generate import DatagenConfig, run as run_datagen
     from eval.runner import EvalConfig, markdown_table, run as run_eval
-    from train.configs import FinetuneConfig, ModelConfig, PretrainConfig
+    from train.configs import FinetuneConfig, PretrainConfig
     from train.finetune import run as run_finetune
     from train.pretrain import run as run_pretrain
     from train.rundir import read_metrics
@@ -56,18 +56,14 @@ def demo(
     from eval.corrsuite import markdown
 
     typer.echo(markdown(cres), nl=False)
-    rgb_dir = out / "pretrain-lvs-rgb"
-    typer.echo("[demo] pretrain lvs on the estimator's maps (--corr: no GT map, no depth), 400 steps")
-    run_pretrain(PretrainConfig(dataset=sets["train"], val=sets["val"], out=rgb_dir, steps=400, eval_every=100, checkpoint_every=100,
-                                model=ModelConfig(corr=str(corr))))
-    typer.echo("[demo] eval on the held-out test episodes (the @corr rows and pretrain-lvs-rgb see RGB only)")
+    typer.echo("[demo] eval on the held-out test episodes (the @corr rows see RGB only: the estimator's map, no depth)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", "ibvs-gt4-nodepth", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
-                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}", str(rgb_dir)],
+                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}", f"{ft_dir}/best@corr:{corr}"],
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
     from eval.page import write as write_page
 
-    page = write_page([out / "eval", out / "eval-corr", run_dir, ft_dir, rgb_dir], out / "report", overwrite=True)
+    page = write_page([out / "eval", out / "eval-corr", run_dir, ft_dir], out / "report", overwrite=True)
     typer.echo(f"[demo] results page (open in a browser): {page / 'index.html'}")
