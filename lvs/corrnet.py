@@ -172,7 +172,6 @@ def _modules():
             norm = torch.tensor([2.0 / w4, 2.0 / h4], device=c4.device, dtype=up.dtype)
             warped = Fn.grid_sample(f2, (tgt + 0.5) * norm - 1.0, align_corners=False)  # goal features at the targets
             r = self.cfg.radius
-            k = (2 * r + 1) ** 2
             # PWC-Net's cost volume: the current feature against the warped goal features around it
             pad = Fn.pad(warped, (r, r, r, r))  # window (dy, dx) of pixel (y, x) = pad[y + r + dy, x + r + dx]
             cost = torch.stack([(pad[:, :, i : i + h4, j : j + w4] * f1).sum(1) for i in range(2 * r + 1) for j in range(2 * r + 1)],
