@@ -24,6 +24,7 @@ from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
+from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
 app = typer.Typer(
     name="lvs",
@@ -235,21 +236,6 @@ def finetune(
     from train.finetune import run
 
     typer.echo(str(run(cfg)))
-
-
-_IBVS_FEATURES = ("gt4", "gtdense", "sift", "orb", "akaze")  # mirrors eval.ibvs (kept light: no cv2 import)
-_IBVS_DEPTHS = ("gtdepth", "constdepth", "noisydepth", "nodepth")
-_METHOD_HELP = (
-    "Method, repeatable. oracle; ibvs (= ibvs-gt4-gtdepth); "
-    + ", ".join(f"ibvs-{f}-{d}" for f in _IBVS_FEATURES for d in _IBVS_DEPTHS)
-    + ", ibvs-corr:CORR_RUN-DEPTH (the learned estimator's features)"
-    + ", each optionally followed by IBVS options @continuous (a continuous step instead of the nearest "
-    "action), @gainG, @stopPX2 (stop below this mean squared feature error, px^2 at 256x256), @marginPX "
-    "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
-    + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
-    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), and @mirror (test-time mirror augmentation) "
-    "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
-)
 
 
 @app.command(name="eval")
