@@ -241,12 +241,12 @@ def test_eval_help_lists_every_variant():
     r = _lvs("eval", "--help")
     assert r.returncode == 0
     flat = " ".join(r.stdout.split()).replace("│", "").replace(" ", "")
-    for v in IBVS_VARIANTS + ["oracle", "@smoothK", "@dis"]:
+    for v in IBVS_VARIANTS + ["oracle", "@smoothK", "@dis", "@corr:CORR_RUN", "ibvs-corr:CORR_RUN-DEPTH"]:
         assert v.replace(" ", "") in flat, v
     from eval.ibvs import DEPTHS, FEATURES
-    from lvs.cli import app
+    from lvs.cli import helptext
 
-    assert app._IBVS_FEATURES == FEATURES and app._IBVS_DEPTHS == DEPTHS
+    assert helptext._IBVS_FEATURES == FEATURES and helptext._IBVS_DEPTHS == DEPTHS
 
 
 def test_suites_table3_and_noise(eval_dataset, tiny_datasets, tmp_path):
