@@ -155,6 +155,8 @@ def test_bad_estimators_are_one_line_and_exit_2(corr_run, tiny_datasets, tmp_pat
         gym.make("lvs/ServoNav-v0", resolution=64, correspondence=f"learned:{pre}")
     r = cli("pretrain", "--dataset", test, "--model", "corr", "--out", tmp_path / "c")
     assert r.returncode == 2 and "train split" in r.stderr
+    r = cli("pretrain", "--dataset", train, "--model", "corr", "--out", tmp_path / "c0", "--steps", 0)  # 0 is not "the default"
+    assert r.returncode == 2 and "--steps must be positive" in r.stderr and not (tmp_path / "c0").exists()
 
 
 def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets, tiny_val, tmp_path):

@@ -59,13 +59,11 @@ class CorrTrainConfig:
 
     def __post_init__(self):
         from lvs.dataset import dataset_meta
-        from train.checks import check_device, not_test
+        from train.checks import check_device, not_test, positive
 
         self.dataset, self.out = Path(self.dataset), Path(self.out)
         self.val = Path(self.val) if self.val else None
-        for name in ("steps", "batch_size", "val_pairs", "eval_every", "checkpoint_every"):
-            if getattr(self, name) <= 0:
-                raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        positive(self, "steps", "batch_size", "val_pairs", "eval_every", "checkpoint_every")
         if not (self.lr > 0 and self.valid_weight >= 0):
             raise UserError("need --lr > 0 and --valid-weight >= 0")
         check_device(self.device)

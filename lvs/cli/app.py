@@ -167,14 +167,15 @@ def pretrain(
     corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""
+    pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
     if model == "corr":
         from train.corrtrain import run as run_corr
 
-        typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=steps or C.steps, batch_size=batch_size or C.batch_size,
-                                  lr=lr or C.lr, val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
+        typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=pick(steps, C.steps), batch_size=pick(batch_size, C.batch_size),
+                                  lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
                                   checkpoint_every=checkpoint_every))))
         return
-    steps, batch_size, lr = steps or P.steps, batch_size or P.batch_size, lr or P.lr
+    steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
     mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, head_hidden=head_hidden, head_dropout=head_dropout,
              corr=str(corr) if corr else None)
     cfg = P(dataset=dataset, model=mcfg, out=out or Path("runs") / f"pretrain-{model}", steps=steps, batch_size=batch_size,
