@@ -48,9 +48,9 @@ class Scale:
 SCALES = {
     # the README's tables: about 7 hours on the 2-core machine (see the README)
     "paper": Scale(train=800, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=800, finetune_steps=6000),
-    # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure
+    # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure, no images-only block
     "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
-                     finetune_steps=2000, rewards=(), noise=False),
+                     finetune_steps=2000, rewards=(), noise=False, corr_steps=0),
     # 3 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
                    seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10, corr_steps=3,
