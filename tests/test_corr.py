@@ -172,8 +172,12 @@ def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets,
     np.testing.assert_allclose(est.corr[:2].astype(np.float32), ref, atol=0.06)  # stored as float16
     assert not np.array_equal(est.corr, gt.corr)
     assert PolicyController.from_run(pre).source.estimate == "corr"  # and it reads them at test time by default
+    gt_pre = tmp_path / "pre-gt"  # a policy trained on GT maps, finetuned on the estimate (--corr)
+    assert cli("pretrain", "--dataset", train, "--model", "lvs", "--out", gt_pre, "--steps", 2).returncode == 0
+    r = cli("finetune", "--init", gt_pre, "--corr", gt_pre, "--out", tmp_path / "bad", "--steps", 4)
+    assert r.returncode == 2 and "not a correspondence estimator" in r.stderr and not (tmp_path / "bad").exists()
     ft = tmp_path / "ft"
-    r = cli("finetune", "--init", pre, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
+    r = cli("finetune", "--init", gt_pre, "--corr", corr_run, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
             "--scene", "textured_0000", "--workers", 1, "--no-compile", "--threads", 1, "--val", tiny_val, "--eval-every", 4)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((ft / "best" / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())

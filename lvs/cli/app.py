@@ -230,7 +230,7 @@ def finetune(
         out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
-        eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth,
+        eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth, corr=str(corr) if corr else None,
         oracle_margin=oracle_margin, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
         workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )

@@ -58,8 +58,8 @@ def demo(
     typer.echo(markdown(cres), nl=False)
     typer.echo("[demo] eval on the held-out test episodes (the @corr rows see RGB only: the estimator's map, no depth)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
-                              methods=["oracle", "ibvs", "ibvs-gt4-nodepth", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
-                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}", f"{ft_dir}/best@corr:{corr}"],
+                              methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
+                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}"],
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
