@@ -137,3 +137,19 @@ def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tiny_datasets, tmp_pat
     assert cks
     m = load_model(cks[-1])
     assert all(torch.isfinite(p).all() for p in m.parameters())
+
+
+def test_a_run_written_before_an_option_existed_still_resumes(tmp_path):
+    """A run's identity from before a new (unset) option was added matches the new identity; a real
+    change of settings still stops with one line naming the option."""
+    from lvs.errors import UserError
+    from train.rundir import prepare_run_dir
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"kind": "k", "identity": {"lr": 0.1, "model": {"name": "lvs"}}}))
+    assert prepare_run_dir(run, "k", {"lr": 0.1, "model": {"name": "lvs", "corr": None}, "init": None}, "pretrain") is True
+    with pytest.raises(UserError, match="--lr 0.1 there, 0.2 now"):
+        prepare_run_dir(run, "k", {"lr": 0.2, "model": {"name": "lvs"}}, "pretrain")
+    with pytest.raises(UserError, match="--model"):
+        prepare_run_dir(run, "k", {"lr": 0.1, "model": {"name": "lvs", "corr": "runs/corr"}}, "pretrain")

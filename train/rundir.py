@@ -80,6 +80,14 @@ def read_run_config(run: Path, what: str) -> dict:
         raise UserError(f"{what} {run} is not a run directory (no readable config.json); give an `lvs pretrain` run") from None
 
 
+def _settled(d):
+    """An identity without its unset (None) options, recursively: an option added to lvs later,
+    unset, still matches a run written before it existed, so that run resumes."""
+    if isinstance(d, dict):
+        return {k: _settled(v) for k, v in d.items() if v is not None}
+    return d
+
+
 def prepare_run_dir(run: Path, kind: str, identity: dict, label: str) -> bool:
     """Create the run folder, or check that it holds a run of ``kind`` with the same ``identity``
     (the options that define the run). Returns True when resuming. Never touches other files."""
@@ -92,7 +100,7 @@ def prepare_run_dir(run: Path, kind: str, identity: dict, label: str) -> bool:
             raise UserError(f"--out {run} holds other files (no lvs run config.json); choose a new folder") from None
         if old.get("kind") != kind:
             raise UserError(f"--out {run} holds a run of another kind ({old.get('kind')!r}); choose a new folder")
-        if old.get("identity") != identity:
+        if _settled(old.get("identity")) != _settled(identity):
             was = old.get("identity") or {}
             diff = ", ".join(f"--{k.replace('_', '-')} {was.get(k)} there, {identity.get(k)} now"
                              for k in sorted(set(was) | set(identity)) if was.get(k) != identity.get(k))
