@@ -66,6 +66,7 @@ def write_card(root: Path, meta: dict) -> None:
         f"| overlap px (min / median) | {overlap.min()} / {int(np.median(overlap))} |",
         f"| goal distance m (min / median / max) | {dist.min():.2f} / {np.median(dist):.2f} / {dist.max():.2f} |",
         f"| oracle steps (median / max) | {int(np.median(steps))} / {steps.max()} |",
+        *_goal_rows(meta, eps),
         f"| candidate pairs rejected | {sum(rej.values())} of {tried} ({', '.join(f'{k} {v}' for k, v in sorted(rej.items()))}) |",
         "",
         "![histograms](meta/histograms.png)",
@@ -76,3 +77,14 @@ def write_card(root: Path, meta: dict) -> None:
         "",
     ]
     (root / "README.md").write_text("\n".join(lines))
+
+
+def _goal_rows(meta: dict, eps: list) -> list[str]:
+    """Card rows of an object-goal (``--goal object`` / ``mixed``) dataset."""
+    goal = meta.get("goal", "view")
+    if goal == "view":
+        return []
+    obj = [e for e in eps if e.get("extra", {}).get("goal_object") is not None]
+    bare = sorted({e["scene"] for e in eps} - {e["scene"] for e in obj})
+    row = f"| goals | {goal}: {len(obj)} object crops (`observation.goal_box`, `observation.goal_object`), {len(eps) - len(obj)} whole views |"
+    return [row] + ([f"| view goals only (no furniture) | {', '.join(bare)} |"] if goal == "mixed" and bare else [])

@@ -57,6 +57,7 @@ class DatagenConfig:
     max_steps: int = DEFAULT_MAX_STEPS
     scenes: list[str] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
+    goal: str = "view"  # view | object (a furniture crop, lvs.objects) | mixed (half object where there is furniture)
 
     def __post_init__(self):
         self.out = Path(self.out)
@@ -81,6 +82,15 @@ class DatagenConfig:
                 raise UserError(str(e)) from None
             if s.split != self.split:
                 raise UserError(f"scene {sid} belongs to the {s.split} split, not {self.split}")
+        from lvs.env import GOALS
+        from lvs.objects import furniture
+
+        if self.goal not in GOALS:
+            raise UserError(f"unknown --goal {self.goal!r}; use view, object or mixed")
+        bare = [sid for sid in self.scenes if not furniture(load_scene(sid))]
+        if self.goal == "object" and bare:
+            raise UserError(f"--goal object: scenes {', '.join(bare)} have no furniture (the nontextured family has none); "
+                            "give --scene of textured scenes, or --goal mixed to give view goals there")
 
     def identity(self) -> dict:
         """What defines the data: two runs with the same identity write the same episodes."""
@@ -93,6 +103,7 @@ class DatagenConfig:
             "max_steps": self.max_steps,
             "scenes": list(self.scenes),
             "version": __version__,
+            **({"goal": self.goal} if self.goal != "view" else {}),  # view datasets keep their older identity
         }
 
     @property
@@ -141,11 +152,12 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
                     F.REWARD: np.array([reward], dtype=np.float32),
                     F.DONE: np.array([terminated or truncated], dtype=bool),
                     F.SUCCESS: np.array([next_info["success"]], dtype=bool),
+                    **(F.goal_frame(info) if cfg.goal != "view" else {}),
                 }
             )
 
         rec = run_episode(env, oracle, ep, on_step)
-        if rec.success:
+        if rec.success if rec.object_success is None else rec.object_success:  # object goals: the oracle must reach the object
             break
         rejections["oracle_collision" if rec.collision else "oracle_timeout"] += 1
     else:
@@ -182,7 +194,7 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
     ds = LeRobotDataset.create(
         repo_id=f"lvs/{cfg.split}-{_shard_name(k)}",
         fps=F.FPS,
-        features=F.dataset_features(cfg.resolution),
+        features=F.dataset_features(cfg.resolution, objects=cfg.goal != "view"),
         root=tmp,
         robot_type="lvs-disc",
         use_videos=False,
@@ -221,8 +233,8 @@ def _worker_env(cfg: DatagenConfig):
     global _ENV
     from lvs.env import ServoNavEnv
 
-    if _ENV is None or _ENV.resolution != cfg.resolution:
-        _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps)
+    if _ENV is None or _ENV.resolution != cfg.resolution or _ENV.goal_kind != cfg.goal:
+        _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps, goal=cfg.goal)
     return _ENV
 
 
@@ -446,6 +458,7 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
         "max_steps": cfg.max_steps,
         "resolution": cfg.resolution,
         "correspondence_dtype": F.CORRESPONDENCE_DTYPE,
+        "goal": cfg.goal,
         "generator": {
             "name": GENERATOR,
             "version": __version__,
@@ -473,4 +486,4 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
 
 def _default_argv(cfg: DatagenConfig) -> list[str]:
     return ["lvs", "datagen", "--out", str(cfg.out), "--split", cfg.split, "--episodes", str(cfg.episodes),
-            "--seed", str(cfg.seed), "--resolution", str(cfg.resolution)]
+            "--seed", str(cfg.seed), "--resolution", str(cfg.resolution), *(["--goal", cfg.goal] if cfg.goal != "view" else [])]

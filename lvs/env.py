@@ -9,6 +9,14 @@ pair with the paper's rules and the 1/256 overlap check from the env's scenes.
 ``correspondence="learned:CORR_RUN"`` fills ``correspondence`` with a trained estimator's map of the
 two RGB images (``lvs.corrnet``) instead of the GT map (``"gt"``, the default); the GT map is then
 in ``info["correspondence_gt"]``, for comparison and never for the policy.
+
+``goal="object"`` makes every goal an object crop (``lvs.objects``: the goal view black outside a
+furniture piece's box, the map restricted to matches inside it; textured scenes only), ``"mixed"``
+half of them where the scene has furniture. The crop is in ``info["goal_box"]`` and
+``info["goal_object"]``; when an object-goal episode ends, ``info["object_success"]`` says whether
+the final view reaches the object (with ``object_iou`` and ``object_size_ratio``). An object-goal
+episode terminates when the view reaches the object (the position need not be within 0.2 m:
+``info["success"]`` still reports that, the pose success); a view-goal episode at the pose success.
 """
 
 from __future__ import annotations
@@ -31,10 +39,12 @@ from lvs.geometry import (
     move_pose,
     step_pose,
 )
+from lvs.objects import candidates, crop_box, furniture, mask_outside, object_labels, reached, restrict_map
 from lvs.scenes import SPLITS, ROBOT_RADIUS, default_scene_ids, load_scene
 from lvs.sim import World
 
 DEFAULT_SCENE = "textured_0000"
+GOALS = ("view", "object", "mixed")
 
 
 class ServoNavEnv(gym.Env):
@@ -52,6 +62,7 @@ class ServoNavEnv(gym.Env):
         render_mode: str | None = None,
         max_sample_tries: int = 200,
         correspondence: str = "gt",
+        goal: str = "view",
     ):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
@@ -62,6 +73,13 @@ class ServoNavEnv(gym.Env):
         if distance not in DISTANCES:
             raise ValueError(f"unknown distance {distance!r}; use one of {', '.join(DISTANCES)}")
         self.scene_ids = list(scenes)
+        if goal not in GOALS:
+            raise ValueError(f"unknown goal {goal!r}; use one of {', '.join(GOALS)}")
+        if goal == "object" and not any(furniture(load_scene(sid)) for sid in self.scene_ids):
+            raise ValueError(f"goal='object' needs furniture, and scenes {', '.join(self.scene_ids)} have none (the nontextured "
+                             "family has no furniture); use textured scenes, or goal='mixed' to give view goals there")
+        self.goal_kind = goal
+        self._object = None  # (object index, crop box) of the current episode's object goal
         self.resolution = check_resolution(resolution)
         self._estimator = None
         if correspondence.startswith("learned:") and len(correspondence) > 8:
@@ -127,7 +145,14 @@ class ServoNavEnv(gym.Env):
                 continue
             grgb, dg = world.render(goal)
             srgb, ds = world.render(start)
-            ov = overlap(correspondence_map(ds, start, dg, goal, world.intrinsics))
+            cmap = correspondence_map(ds, start, dg, goal, world.intrinsics)
+            extra = {}
+            if self.goal_kind == "object" or (self.goal_kind == "mixed" and furniture(world.scene) and rng.random() < 0.5):
+                extra = self._sample_object(world, goal, dg, (start, ds), cmap, need, rng)
+                if extra is None:
+                    continue
+                cmap = restrict_map(cmap, extra["goal_box"])
+            ov = overlap(cmap)
             if ov < need:
                 self.rejections["low_overlap"] += 1
                 continue
@@ -135,8 +160,30 @@ class ServoNavEnv(gym.Env):
             # reset() reuses both renders instead of rendering again
             self._goal_view = (sid, goal, grgb, dg)
             self._start_view = (sid, start, srgb, ds)
-            return Episode(sid, start, goal, overlap_px=ov, d_init=d_polar(start, goal))
+            return Episode(sid, start, goal, overlap_px=ov, d_init=d_polar(start, goal), extra=extra)
         raise RuntimeError(f"no valid episode after {self.max_sample_tries} tries in {self.scene_ids}")
+
+    def _sample_object(self, world, goal, goal_depth, start_view, cmap, need, rng):
+        """An object goal in this goal view (``Episode.extra``), or None with the reason counted: the
+        object covers ``OBJECT_SHARE`` of the view, the map restricted to its crop passes the overlap
+        check, and the start view does not already reach it."""
+        labels = object_labels(goal_depth, goal, world.intrinsics, world.scene)
+        objs = candidates(labels)
+        if not objs:
+            self.rejections["no_object"] += 1
+            return None
+        rng.shuffle(objs)
+        for obj in objs:
+            box = crop_box(labels == obj)
+            if overlap(restrict_map(cmap, box)) < need:
+                self.rejections["object_low_overlap"] += 1
+                continue
+            start_labels = object_labels(start_view[1], start_view[0], world.intrinsics, world.scene)
+            if reached(start_labels, obj, box)["object_success"]:
+                self.rejections["object_reached_at_start"] += 1
+                continue
+            return {"goal_object": int(obj), "goal_box": [int(v) for v in box]}
+        return None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -155,6 +202,12 @@ class ServoNavEnv(gym.Env):
         else:
             self.goal_rgb, self.goal_depth = self.world.render(self.goal)
         self._goal_view = None
+        self._object = None
+        self._goal_depth_full = self.goal_depth
+        if ep.extra.get("goal_object") is not None:  # an object goal: the controllers see its crop only
+            self._object = (int(ep.extra["goal_object"]), tuple(int(v) for v in ep.extra["goal_box"]))
+            self.goal_rgb = mask_outside(self.goal_rgb, self._object[1])
+            self.goal_depth = mask_outside(self.goal_depth, self._object[1])
         start_view, self._start_view = self._start_view, None
         self.steps = 0
         self.d_init = self._dist_fn(self.pose, self.goal)
@@ -169,12 +222,16 @@ class ServoNavEnv(gym.Env):
     def _observe(self, rgb=None, depth=None) -> dict:
         if rgb is None:
             rgb, depth = self.world.render(self.pose)
-        self._rgb = rgb
-        cmap = correspondence_map(depth, self.pose, self.goal_depth, self.goal, self.world.intrinsics)
+        self._rgb, self._depth = rgb, depth
+        cmap = correspondence_map(depth, self.pose, self._goal_depth_full, self.goal, self.world.intrinsics)
+        if self._object is not None:
+            cmap = restrict_map(cmap, self._object[1])
         if self._estimator is not None:
             self._gt_map = cmap
             n = float(self.resolution)
             cmap = np.clip(self._estimator.estimate(rgb, self.goal_rgb), -n, n)
+            if self._object is not None:  # the crop's box is part of the goal: matches outside it are not
+                cmap = restrict_map(cmap, self._object[1])
         # fresh goal arrays each step: callers may keep (and modify) what they were given
         return {
             "rgb": rgb,
@@ -184,8 +241,12 @@ class ServoNavEnv(gym.Env):
             "correspondence": cmap,
         }
 
-    def _info(self, success: bool) -> dict:
+    def _info(self, success: bool, done: bool = False) -> dict:
         extra = {} if self._estimator is None else {"correspondence_gt": self._gt_map}
+        if self._object is not None:
+            extra["goal_object"], extra["goal_box"] = self._object
+            if done:
+                extra.update(self.object_outcome())
         return {
             **extra,
             "pose": self.pose,
@@ -197,6 +258,14 @@ class ServoNavEnv(gym.Env):
             "collision": self.collided,
             "steps": self.steps,
         }
+
+    def object_outcome(self) -> dict:
+        """Whether the current view reaches the episode's object goal (``lvs.objects.reached``); {}
+        for a view goal."""
+        if self._object is None:
+            return {}
+        labels = object_labels(self._depth, self.pose, self.world.intrinsics, self.world.scene)
+        return reached(labels, *self._object)
 
     def step(self, action):
         if self.episode is None:
@@ -218,17 +287,19 @@ class ServoNavEnv(gym.Env):
             # the robot stops where it was; the episode ends as a failure with reward 0
             self.collided = True
             obs = self._observe()
-            return obs, 0.0, True, False, self._info(success=False)
+            return obs, 0.0, True, False, self._info(success=False, done=True)
         self.pose = new
         d = self._dist_fn(self.pose, self.goal)
         reward = self._reward_fn(self._d, d, self.d_init)
         self._d = d
         success = is_success(self.pose, self.goal)
-        if success:
-            reward += self.success_bonus
         obs = self._observe()
-        truncated = (not success) and self.steps >= self.max_steps
-        return obs, float(reward), bool(success), bool(truncated), self._info(success=success)
+        # a view goal is reached at the goal position; an object goal when the view frames the object as the crop does
+        done = success if self._object is None else self.object_outcome()["object_success"]
+        if done:
+            reward += self.success_bonus
+        truncated = (not done) and self.steps >= self.max_steps
+        return obs, float(reward), bool(done), bool(truncated), self._info(success=success, done=done or truncated)
 
     def render(self):
         if self.render_mode == "rgb_array" and self.episode is not None:

@@ -14,6 +14,8 @@ ACTION = "action"
 REWARD = "next.reward"
 DONE = "next.done"
 SUCCESS = "next.success"
+GOAL_BOX = "observation.goal_box"  # object goals only: the crop (x0, y0, x1, y1), -1s for a view goal
+GOAL_OBJECT = "observation.goal_object"  # object goals only: the furniture piece's scene box index, -1 for a view goal
 
 TASK = "drive until the camera sees the goal view"
 FPS = 10
@@ -21,8 +23,18 @@ VIDEO_BACKEND = "pyav"  # torchcodec cannot load without a system FFmpeg; choose
 CORRESPONDENCE_DTYPE = "float16"
 
 
-def dataset_features(resolution: int) -> dict:
-    """LeRobot ``features`` for images stored as (lossless) image files: PNG RGB, TIFF float depth."""
+def goal_frame(info: dict) -> dict:
+    """The object-goal keys of one frame (``-1`` for a view goal of a mixed dataset)."""
+    import numpy as np
+
+    box = info.get("goal_box") or (-1, -1, -1, -1)
+    obj = info.get("goal_object")
+    return {GOAL_BOX: np.asarray(box, dtype=np.int32), GOAL_OBJECT: np.array([-1 if obj is None else obj], dtype=np.int32)}
+
+
+def dataset_features(resolution: int, objects: bool = False) -> dict:
+    """LeRobot ``features`` for images stored as (lossless) image files: PNG RGB, TIFF float depth.
+    ``objects``: the datasets of ``--goal object`` / ``mixed`` also carry the goal crop's box and object."""
     n = int(resolution)
     hwc = ["height", "width", "channels"]
     img = {"dtype": "image", "shape": (n, n, 3), "names": hwc}
@@ -40,4 +52,6 @@ def dataset_features(resolution: int) -> dict:
         REWARD: {"dtype": "float32", "shape": (1,), "names": None},
         DONE: {"dtype": "bool", "shape": (1,), "names": None},
         SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
+        **({GOAL_BOX: {"dtype": "int32", "shape": (4,), "names": ["x0", "y0", "x1", "y1"]},
+            GOAL_OBJECT: {"dtype": "int32", "shape": (1,), "names": None}} if objects else {}),
     }

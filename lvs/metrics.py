@@ -5,7 +5,9 @@
   ``S * l / max(l, p)`` with ``l`` the oracle's path length for the episode (0.1 m per oracle step)
   and ``p`` the path the agent drove; mean with a normal-approximation interval;
 - final position / heading error, steps: mean with a normal-approximation interval;
-- collisions: count and rate.
+- collisions: count and rate;
+- object goals (``lvs.objects``): the object-reaching success rate over the episodes that have an
+  object goal, overall and per family, with its Wilson interval.
 """
 
 from __future__ import annotations
@@ -69,6 +71,17 @@ def summarize(records) -> dict:
     head_m, head_ci = mean_ci(r.final_heading_error_rad for r in records)
     steps_m, steps_ci = mean_ci(r.steps for r in records)
     coll = sum(r.collision for r in records)
+    objs = [r for r in records if getattr(r, "object_success", None) is not None]
+    extra = {}
+    if objs:
+        k = sum(r.object_success for r in objs)
+        ofams: dict[str, list] = {}
+        for r in objs:
+            ofams.setdefault(parse_scene_id(r.episode.scene)[0], []).append(r)
+        extra = {"object_episodes": len(objs), "object_success_rate": k / len(objs), "object_success_rate_ci95": list(wilson(k, len(objs))),
+                 "object_success_rate_by_family": {f: {"rate": sum(r.object_success for r in v) / len(v),
+                                                       "ci95": list(wilson(sum(r.object_success for r in v), len(v))), "n": len(v)}
+                                                   for f, v in sorted(ofams.items())}}
     return {
         "success_rate": overall["rate"],
         "success_rate_ci95": overall["ci95"],
@@ -90,4 +103,5 @@ def summarize(records) -> dict:
         "steps_ci95": list(steps_ci),
         "collisions": coll,
         "collision_rate": coll / len(records) if records else float("nan"),
+        **extra,
     }

@@ -24,6 +24,7 @@ class EpisodeRecord:
     final_position_error_m: float = 0.0
     final_heading_error_rad: float = 0.0
     stopped: bool = False  # the controller stopped (e.g. IBVS converged or lost its features)
+    object_success: bool | None = None  # object goals: the final view reaches the object (lvs.objects)
 
     @property
     def path_length(self) -> float:
@@ -64,6 +65,8 @@ def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook
     rec.steps = info["steps"]
     rec.final_position_error_m = position_error(info["pose"], info["goal"])
     rec.final_heading_error_rad = heading_error(info["pose"], info["goal"])
+    if info.get("goal_object") is not None:
+        rec.object_success = bool(env.object_outcome()["object_success"])
     return rec
 
 

@@ -123,6 +123,7 @@ def datagen(
     scene: Annotated[
         Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes.")
     ] = None,
+    goal: Annotated[str, typer.Option(help="view (the goal is a whole view), object (a furniture piece's crop: the goal view black outside its box, the map restricted to it; textured scenes only) or mixed (half object goals where a scene has furniture).")] = "view",
 ) -> None:
     """Sample start/goal pairs (overlap >= 1/256 of the image, oracle must succeed), roll out the oracle and write RGB, depth, correspondence, poses and oracle actions as a LeRobot dataset. Rerun the same command to resume after an interruption."""
     from datagen.generate import DatagenConfig, run
@@ -139,6 +140,7 @@ def datagen(
         max_steps=max_steps,
         scenes=list(scene or []),
         argv=["lvs", *sys.argv[1:]] if sys.argv and sys.argv[0].endswith("lvs") else [],
+        goal=goal,
     )
     path = run(cfg)
     typer.echo(str(path))

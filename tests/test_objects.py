@@ -1,0 +1,121 @@
+"""Object goals (lvs.objects): the labels agree with the real renderer, the env's crop goals follow
+their definition, datagen writes them in the LeRobot schema, eval scores object reaching, bad input."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lvs.controllers import Oracle
+from lvs.env import ServoNavEnv
+from lvs.objects import OBJECT_SHARE, crop_box, iou, jitter_box, object_labels, reached, size_ratio
+from lvs.rollout import run_episode
+from lvs.sim import World
+
+SCENE = "textured_0000"
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def object_env():
+    env = ServoNavEnv(scenes=[SCENE], resolution=64, goal="object")
+    yield env
+    env.close()
+
+
+def test_labels_are_the_pixels_that_change_when_the_object_is_removed(object_env):
+    """Independent of the labelling maths: render the goal view again without the object's box."""
+    ep = object_env.sample_episode(np.random.default_rng(3))
+    obj = ep.extra["goal_object"]
+    world = object_env.world_for(SCENE)
+    _, depth = world.render(ep.goal_pose)
+    labels = object_labels(depth, ep.goal_pose, world.intrinsics, world.scene)
+    scene = world.scene
+    bare = World(dataclasses.replace(scene, boxes=[b for i, b in enumerate(scene.boxes) if i != obj]), 64)
+    _, depth_without = bare.render(ep.goal_pose)
+    bare.close()
+    changed = np.abs(depth_without - depth) > 0.02
+    mine = labels == obj
+    assert mine.sum() >= OBJECT_SHARE[0] * mine.size
+    assert (mine & changed).sum() / (mine | changed).sum() > 0.85
+
+
+def test_object_goal_episodes_follow_the_crop_definition(object_env):
+    rng = np.random.default_rng(0)
+    oracle, reached_n = Oracle(), 0
+    for _ in range(4):
+        ep = object_env.sample_episode(rng)
+        obs, info = object_env.reset(options={"episode": ep.to_dict()})  # the dict form replays the same goal
+        x0, y0, x1, y1 = info["goal_box"]
+        assert info["goal_object"] == ep.extra["goal_object"] and 0 <= x0 < x1 <= 64 and 0 <= y0 < y1 <= 64
+        outside = np.ones((64, 64), bool)
+        outside[y0:y1, x0:x1] = False
+        assert not obs["goal_rgb"][outside].any() and obs["goal_rgb"][~outside].any()  # the crop in place, black around it
+        cmap = obs["correspondence"]
+        v, u = np.nonzero(cmap[..., 2] > 0.5)
+        tu, tv = u + cmap[v, u, 0], v + cmap[v, u, 1]
+        assert len(u) >= 16 and (tu >= x0 - 0.5).all() and (tu < x1 - 0.5).all() and (tv >= y0 - 0.5).all() and (tv < y1 - 0.5).all()
+        assert not cmap[outside & (cmap[..., 2] < 0.5)].any()  # invalid pixels all zero (CONTRACTS §2)
+        rec = run_episode(object_env, oracle, ep)
+        assert rec.object_success is not None
+        reached_n += rec.object_success
+        if rec.object_success and not rec.collision:
+            assert rec.steps < object_env.max_steps  # reaching the object ends the episode
+    assert reached_n >= 2
+
+
+def test_reaching_needs_overlap_and_size():
+    labels = np.full((64, 64), -1, np.int16)
+    labels[20:40, 20:40] = 7
+    box = crop_box(labels == 7)
+    assert box == (18, 18, 42, 42)
+    assert reached(labels, 7, box)["object_success"]
+    assert not reached(labels, 3, box)["object_success"]  # not in view
+    shifted = np.roll(labels, 12, axis=1)
+    assert iou(crop_box(shifted == 7), box) < 0.5 and not reached(shifted, 7, box)["object_success"]
+    small = np.full((64, 64), -1, np.int16)
+    small[25:35, 25:35] = 7
+    assert size_ratio(crop_box(small == 7), box) < 0.75 and not reached(small, 7, box)["object_success"]
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        j = jitter_box(box, 0.3, 0.3, (64, 64), rng)
+        assert 0 <= j[0] < j[2] <= 64 and 0 <= j[1] < j[3] <= 64
+
+
+def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = tmp_path / "obj"
+    r = cli("datagen", "--split", "test", "--scene", "textured_1000", "--episodes", 2, "--resolution", 64, "--goal", "object", "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    meta = json.loads((out / "meta" / "lvs.json").read_text())
+    assert meta["goal"] == "object" and all(e["extra"]["goal_object"] >= 0 for e in meta["episodes"])
+    ds = LeRobotDataset("lvs/obj", root=out, video_backend="pyav")
+    fr = ds[0]
+    assert list(fr["observation.goal_box"].numpy()) == meta["episodes"][0]["extra"]["goal_box"]
+    assert int(fr["observation.goal_object"]) == meta["episodes"][0]["extra"]["goal_object"]
+    assert "object crops" in (out / "README.md").read_text()
+    ev = tmp_path / "ev"
+    r = cli("eval", "--dataset", out, "--out", ev, "--method", "oracle")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((ev / "results.json").read_text())["methods"]["oracle"]
+    assert res["object_episodes"] == 2 and res["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
+
+
+def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):
+    r = cli("datagen", "--split", "test", "--scene", "nontextured_1000", "--episodes", 1, "--resolution", 64, "--goal", "object",
+            "--out", tmp_path / "x")
+    assert r.returncode == 2 and "no furniture" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+    with pytest.raises(ValueError, match="needs furniture"):
+        ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="object")
+    env = ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="mixed")  # view goals there
+    ep = env.sample_episode(np.random.default_rng(0))
+    assert "goal_object" not in ep.extra
+    env.close()
