@@ -67,10 +67,11 @@ def run(cfg) -> dict:
     from tqdm import tqdm
 
     from lvs.correspondence import colorize, estimate_errors, finish_errors
-    from lvs.dataset import dataset_id, dataset_meta
+    from lvs.dataset import check_view_goals, dataset_id, dataset_meta
     from train.data import TrainData
 
     meta = dataset_meta(cfg.dataset)
+    check_view_goals(cfg.dataset, meta, "--dataset", "--suite corr")
     if meta["split"] == "train":
         print(f"lvs: warning: {cfg.dataset} is a train split: the estimator was trained on such scenes", file=sys.stderr)
     est = _estimators(cfg.methods, int(meta["resolution"]))

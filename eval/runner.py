@@ -178,7 +178,8 @@ def run(cfg: EvalConfig) -> dict:
                          "collision": int(rec.collision), "stopped": int(rec.stopped), "steps": rec.steps,
                          "oracle_steps": ep.oracle_steps, "final_position_error_m": round(rec.final_position_error_m, 4),
                          "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
-                         "path_length_m": round(rec.path_length, 3)})
+                         "path_length_m": round(rec.path_length, 3),
+                         "object_success": "" if rec.object_success is None else int(rec.object_success)})
         summary = summarize(recs)
         if isinstance(ctrl, PolicyController):
             summary["model"] = ctrl.cfg.name
@@ -218,8 +219,9 @@ def run(cfg: EvalConfig) -> dict:
 
 
 def markdown_table(results: dict) -> str:
-    lines = ["| method | success | short | long | SPL | final pos. err [m] | collisions | episodes |",
-             "|---|---|---|---|---|---|---|---|"]
+    objects = any("object_success_rate" in m for m in results["methods"].values())  # object-goal episodes: one more column
+    lines = ["| method | success | short | long | SPL | final pos. err [m] | collisions | episodes |" + (" object reached |" if objects else ""),
+             "|---|---|---|---|---|---|---|---|" + ("---|" if objects else "")]
 
     def pct(x, ci=None):
         if x != x:
@@ -230,7 +232,9 @@ def markdown_table(results: dict) -> str:
     for name, m in results["methods"].items():
         lines.append(f"| {name} | {pct(m['success_rate'], m['success_rate_ci95'])} | {pct(m['success_rate_short'])} | "
                      f"{pct(m['success_rate_long'])} | {m['spl']:.3f} | {m['final_position_error_m']:.2f} | "
-                     f"{m['collisions']} | {m['episodes']} |")
+                     f"{m['collisions']} | {m['episodes']} |"
+                     + (f" {pct(m['object_success_rate'], m['object_success_rate_ci95'])} of {m['object_episodes']} |"
+                        if "object_success_rate" in m else " – |" if objects else ""))
     return "\n".join(lines) + "\n"
 
 

@@ -38,6 +38,15 @@ def dataset_meta(root: Path) -> dict:
     return meta
 
 
+def check_view_goals(root: Path, meta: dict, what: str, tool: str) -> None:
+    """``tool`` needs whole-view goals: an object-goal dataset (``lvs datagen --goal object|mixed``)
+    is a UserError naming ``what`` (the option) and the fix."""
+    goal = meta.get("goal", "view")
+    if goal != "view":
+        raise UserError(f"{what} {root} has {goal} goals (object crops), but {tool} needs whole-view goals; "
+                        "give a dataset made without --goal (or --goal view)")
+
+
 @dataclass
 class EpisodeSet:
     """The fixed episodes of a dataset, with what every evaluation of them must share."""

@@ -106,6 +106,9 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((ev / "results.json").read_text())["methods"]["oracle"]
     assert res["object_episodes"] == 2 and res["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
+    r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
+    assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert "object reached" in (ev / "results.md").read_text() and "object_success" in (ev / "episodes.csv").read_text()
 
 
 def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):

@@ -58,7 +58,7 @@ class CorrTrainConfig:
     """Mirror and colour augmentation."""
 
     def __post_init__(self):
-        from lvs.dataset import dataset_meta
+        from lvs.dataset import check_view_goals, dataset_meta
         from train.checks import check_device, not_test, positive
 
         self.dataset, self.out = Path(self.dataset), Path(self.out)
@@ -72,8 +72,10 @@ class CorrTrainConfig:
         if meta["split"] != "train":
             raise UserError(f"--dataset {self.dataset} is a {meta['split']}-split dataset; train the estimator on a train split "
                             "(`lvs datagen --split train`) so that val and test scenes stay unseen")
+        check_view_goals(self.dataset, meta, "--dataset", "the correspondence estimator")
         if self.val is not None:
             vmeta = dataset_meta(self.val)
+            check_view_goals(self.val, vmeta, "--val", "the correspondence estimator")
             if int(vmeta["resolution"]) != res:
                 raise UserError(f"--val {self.val} is {vmeta['resolution']}x{vmeta['resolution']} but --dataset is {res}x{res}; "
                                 "use datasets of one resolution")
