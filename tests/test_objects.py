@@ -122,3 +122,17 @@ def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):
     ep = env.sample_episode(np.random.default_rng(0))
     assert "goal_object" not in ep.extra
     env.close()
+
+
+def test_finetune_goal_reaches_the_training_env(tmp_path):
+    from lvs.errors import UserError
+    from train.configs import FinetuneConfig
+    from train.envpool import env_kwargs
+
+    cfg = FinetuneConfig(out=tmp_path / "ft", model="lvs", goal="mixed")
+    assert env_kwargs(cfg, 128)["goal"] == "mixed"
+    assert env_kwargs(FinetuneConfig(out=tmp_path / "v", model="lvs"), 128)["goal"] == "view"
+    with pytest.raises(UserError, match="no furniture"):
+        FinetuneConfig(out=tmp_path / "o", model="lvs", goal="object")  # the default train scenes include nontextured ones
+    r = cli("finetune", "--model", "lvs", "--goal", "objects", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "unknown --goal" in r.stderr and not (tmp_path / "x").exists()

@@ -193,6 +193,8 @@ class FinetuneConfig:
     """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
     corr: str | None = None
     """Estimator run whose maps the env workers give the policy (RGB only). Default: the init run's --corr (none: the GT map)."""
+    goal: str | None = None
+    """Training goals: view (whole views, the default), object (furniture crops; textured scenes only) or mixed (half crops)."""
     # --- DQN (the paper, the authors' code)
     batch_size: int = 128
     """Minibatch size."""
@@ -294,6 +296,14 @@ class FinetuneConfig:
             if getattr(self, name) is not None and getattr(self, name) <= 0:
                 raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         check_device(self.device)
+        if self.goal not in (None, "view", "object", "mixed"):
+            raise UserError(f"unknown --goal {self.goal!r}; use view, object or mixed")
+        if self.goal == "object":
+            from lvs.objects import furniture
+            from lvs.scenes import default_scene_ids, load_scene
+
+            if bare := [s for s in (self.scenes or default_scene_ids("train")) if not furniture(load_scene(s))]:
+                raise UserError(f"--goal object: scenes {', '.join(bare)} have no furniture; give --scene of textured scenes or --goal mixed")
         if self.scenes:
             from lvs.scenes import load_scene
 

@@ -24,6 +24,7 @@ from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
+from lvs.cli.helptext import BENCH_HELP
 from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
 app = typer.Typer(
@@ -75,7 +76,7 @@ def scenes(
         typer.echo(f"{sid}\t{s.family}\t{w:.1f} x {h:.1f} m\twalls={kinds.count('wall')}\tfurniture={kinds.count('furniture')}")
 
 
-@app.command()
+@app.command(help=BENCH_HELP)
 def benchmark(
     seconds: Annotated[float, typer.Option(help="Seconds spent on each timed figure.")] = 2.0,
     datagen_episodes: Annotated[
@@ -83,7 +84,6 @@ def benchmark(
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
 ) -> None:
-    """Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."""
     from lvs.bench import bench_env, bench_world
 
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
@@ -216,6 +216,7 @@ def finetune(
     oracle_margin: Annotated[float, typer.Option(help=doc(FT, "oracle_margin"))] = FT.oracle_margin,
     smooth: Annotated[Optional[int], typer.Option(help=doc(FT, "smooth"))] = None,
     corr: Annotated[Optional[Path], typer.Option(help=doc(FT, "corr"))] = None,
+    goal: Annotated[Optional[str], typer.Option(help=doc(FT, "goal"))] = None,
     eval_every: Annotated[int, typer.Option(help=doc(FT, "eval_every"))] = FT.eval_every,
     eval_episodes: Annotated[Optional[int], typer.Option(help=doc(FT, "eval_episodes"))] = None,
     checkpoint_every: Annotated[int, typer.Option(help=doc(FT, "checkpoint_every"))] = FT.checkpoint_every,
@@ -232,7 +233,7 @@ def finetune(
         out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
-        eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth, corr=str(corr) if corr else None,
+        eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth, corr=str(corr) if corr else None, goal=goal,
         oracle_margin=oracle_margin, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
         workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )

@@ -13,3 +13,5 @@ METHOD_HELP = (
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
 )
+
+BENCH_HELP = "Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."
