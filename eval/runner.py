@@ -10,6 +10,7 @@ import csv
 import math
 import json
 import os
+import re
 import shutil
 import sys
 import time
@@ -74,6 +75,18 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     ctrl = IBVS(parts[1], parts[2], seed=seed, corr_run=corr_run, **kw)
     ctrl.name = method
     return ctrl
+
+
+def box_noise_of(method: str) -> tuple[str, float]:
+    """``METHOD@boxS`` -> (METHOD, S): on object goals, the crop comes from a detector with noise S
+    (sigma of its shift and log-scale, as a fraction of its size; ``lvs.objects.jitter_box``)."""
+    keep, sigma = [], 0.0
+    for i, part in enumerate(method.split("@")):
+        if i and re.fullmatch(r"box(\d+\.?\d*|\.\d+)", part):
+            sigma = float(part[3:])
+        else:
+            keep.append(part)
+    return "@".join(keep), sigma
 
 
 def make_controller(method: str, resolution: int, seed: int = 0):
@@ -147,17 +160,19 @@ def run(cfg: EvalConfig) -> dict:
     res, episodes = eset.resolution, eset.episodes
     if eset.split != "test":
         print(f"lvs: warning: {cfg.dataset} is a {eset.split} split, not the test split: its scores are not the held-out benchmark", file=sys.stderr)
-    controllers = [make_controller(m, res, cfg.seed) for m in cfg.methods]  # validate all before any work
+    noise = [box_noise_of(m) for m in cfg.methods]
+    controllers = [make_controller(m, res, cfg.seed) for m, _ in noise]  # validate all before any work
     names = []
-    for m, c in zip(cfg.methods, controllers):
-        n = m if (m == "oracle" or m.startswith("ibvs")) else c.name
+    for m, c, (_, sigma) in zip(cfg.methods, controllers, noise):
+        n = m if (m.startswith("oracle") or m.startswith("ibvs")) else c.name + (f"@box{sigma:g}" if sigma else "")
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
     env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
                "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
     rows, records_by, videos = [], {}, {}
-    for method, name, ctrl in zip(cfg.methods, names, controllers):
+    for method, name, ctrl, (_, sigma) in zip(cfg.methods, names, controllers, noise):
+        env.box_noise = sigma
         recs = []
         t0 = time.perf_counter()
         recorder = None

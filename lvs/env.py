@@ -15,11 +15,14 @@ furniture piece's box, the map restricted to matches inside it; textured scenes 
 half of them where the scene has furniture. The crop is in ``info["goal_box"]`` and
 ``info["goal_object"]``; when an object-goal episode ends, ``info["object_success"]`` says whether
 the final view reaches the object (with ``object_iou`` and ``object_size_ratio``). An object-goal
-episode terminates when the view reaches the object (the position need not be within 0.2 m:
+episode terminates when the view reaches the object (the true crop: ``box_noise`` > 0 gives the
+controllers a detector's jittered and rescaled crop instead) (the position need not be within 0.2 m:
 ``info["success"]`` still reports that, the pose success); a view-goal episode at the pose success.
 """
 
 from __future__ import annotations
+
+import zlib
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +42,7 @@ from lvs.geometry import (
     move_pose,
     step_pose,
 )
-from lvs.objects import candidates, crop_box, furniture, mask_outside, object_labels, reached, restrict_map
+from lvs.objects import candidates, crop_box, furniture, jitter_box, mask_outside, object_labels, reached, restrict_map
 from lvs.scenes import SPLITS, ROBOT_RADIUS, default_scene_ids, load_scene
 from lvs.sim import World
 
@@ -63,6 +66,7 @@ class ServoNavEnv(gym.Env):
         max_sample_tries: int = 200,
         correspondence: str = "gt",
         goal: str = "view",
+        box_noise: float = 0.0,
     ):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
@@ -79,6 +83,7 @@ class ServoNavEnv(gym.Env):
             raise ValueError(f"goal='object' needs furniture, and scenes {', '.join(self.scene_ids)} have none (the nontextured "
                              "family has no furniture); use textured scenes, or goal='mixed' to give view goals there")
         self.goal_kind = goal
+        self.box_noise = float(box_noise)  # object goals: detector noise, sigma of the crop's shift and log-scale (of its size)
         self._object = None  # (object index, crop box) of the current episode's object goal
         self.resolution = check_resolution(resolution)
         self._estimator = None
@@ -206,8 +211,12 @@ class ServoNavEnv(gym.Env):
         self._goal_depth_full = self.goal_depth
         if ep.extra.get("goal_object") is not None:  # an object goal: the controllers see its crop only
             self._object = (int(ep.extra["goal_object"]), tuple(int(v) for v in ep.extra["goal_box"]))
-            self.goal_rgb = mask_outside(self.goal_rgb, self._object[1])
-            self.goal_depth = mask_outside(self.goal_depth, self._object[1])
+            self._box = self._object[1]
+            if self.box_noise > 0:  # an imperfect detector's crop, the same for every controller on this episode
+                key = zlib.crc32(repr((ep.scene, tuple(self.goal), tuple(self.pose))).encode())
+                self._box = jitter_box(self._box, self.box_noise, self.box_noise, self.goal_rgb.shape[:2], np.random.default_rng(key))
+            self.goal_rgb = mask_outside(self.goal_rgb, self._box)
+            self.goal_depth = mask_outside(self.goal_depth, self._box)
         start_view, self._start_view = self._start_view, None
         self.steps = 0
         self.d_init = self._dist_fn(self.pose, self.goal)
@@ -225,13 +234,13 @@ class ServoNavEnv(gym.Env):
         self._rgb, self._depth = rgb, depth
         cmap = correspondence_map(depth, self.pose, self._goal_depth_full, self.goal, self.world.intrinsics)
         if self._object is not None:
-            cmap = restrict_map(cmap, self._object[1])
+            cmap = restrict_map(cmap, self._box)
         if self._estimator is not None:
             self._gt_map = cmap
             n = float(self.resolution)
             cmap = np.clip(self._estimator.estimate(rgb, self.goal_rgb), -n, n)
             if self._object is not None:  # the crop's box is part of the goal: matches outside it are not
-                cmap = restrict_map(cmap, self._object[1])
+                cmap = restrict_map(cmap, self._box)
         # fresh goal arrays each step: callers may keep (and modify) what they were given
         return {
             "rgb": rgb,
@@ -244,7 +253,7 @@ class ServoNavEnv(gym.Env):
     def _info(self, success: bool, done: bool = False) -> dict:
         extra = {} if self._estimator is None else {"correspondence_gt": self._gt_map}
         if self._object is not None:
-            extra["goal_object"], extra["goal_box"] = self._object
+            extra["goal_object"], extra["goal_box"] = self._object[0], self._box
             if done:
                 extra.update(self.object_outcome())
         return {

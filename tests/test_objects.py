@@ -70,6 +70,25 @@ def test_object_goal_episodes_follow_the_crop_definition(object_env):
     assert reached_n >= 2
 
 
+def test_a_noisy_detector_changes_the_crop_the_controllers_get_not_the_target(object_env):
+    ep = object_env.sample_episode(np.random.default_rng(1))
+    _, info = object_env.reset(options={"episode": ep})
+    object_env.box_noise = 0.2
+    obs, noisy = object_env.reset(options={"episode": ep})
+    _, again = object_env.reset(options={"episode": ep})
+    object_env.box_noise = 0.0
+    assert tuple(noisy["goal_box"]) != tuple(info["goal_box"]) and again["goal_box"] == noisy["goal_box"]  # per episode, repeatable
+    x0, y0, x1, y1 = noisy["goal_box"]
+    assert not obs["goal_rgb"][:y0].any() and not obs["goal_rgb"][:, x1:].any()
+    world = object_env.world_for(SCENE)  # the target stays the true crop
+    _, depth = world.render(ep.start_pose)
+    labels = object_labels(depth, ep.start_pose, world.intrinsics, world.scene)
+    assert object_env.object_outcome() == reached(labels, ep.extra["goal_object"], tuple(ep.extra["goal_box"]))
+    from eval.runner import box_noise_of
+
+    assert box_noise_of("runs/a@corr:runs/c@box0.15") == ("runs/a@corr:runs/c", 0.15) and box_noise_of("oracle") == ("oracle", 0.0)
+
+
 def test_reaching_needs_overlap_and_size():
     labels = np.full((64, 64), -1, np.int16)
     labels[20:40, 20:40] = 7
@@ -102,10 +121,11 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     assert int(fr["observation.goal_object"]) == meta["episodes"][0]["extra"]["goal_object"]
     assert "object crops" in (out / "README.md").read_text()
     ev = tmp_path / "ev"
-    r = cli("eval", "--dataset", out, "--out", ev, "--method", "oracle")
+    r = cli("eval", "--dataset", out, "--out", ev, "--method", "oracle", "--method", "ibvs@box0.3")
     assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads((ev / "results.json").read_text())["methods"]["oracle"]
-    assert res["object_episodes"] == 2 and res["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
+    res = json.loads((ev / "results.json").read_text())["methods"]
+    assert res["oracle"]["object_episodes"] == 2 and res["oracle"]["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
+    assert res["ibvs@box0.3"]["object_episodes"] == 2
     r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
     assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "object reached" in (ev / "results.md").read_text() and "object_success" in (ev / "episodes.csv").read_text()

@@ -11,7 +11,8 @@ METHOD_HELP = (
     "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), and @mirror (test-time mirror augmentation) "
-    "(e.g. runs/pretrain-lvs@smooth5@sigma8)."
+    "(e.g. runs/pretrain-lvs@smooth5@sigma8). Any method may end in @boxS: on object-goal episodes its crop comes "
+    "from a noisy detector (the box shifted and rescaled with sigma S of its size; e.g. oracle@box0.1)."
 )
 
 BENCH_HELP = "Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."
