@@ -42,6 +42,7 @@ from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
 
 SPLIT_CODES = {"train": 0, "test": 1, "val": 2}
 MAX_PAIR_TRIES = 200
+MIN_ORACLE_STEPS = 3  # an object framed after one or two steps is no task (view goals, 0.5 m away, take >= 3 anyway)
 
 
 @dataclass
@@ -157,9 +158,10 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
             )
 
         rec = run_episode(env, oracle, ep, on_step)
-        if rec.success if rec.object_success is None else rec.object_success:  # object goals: the oracle must reach the object
+        ok = rec.success if rec.object_success is None else rec.object_success  # object goals: the oracle must reach the object
+        if ok and rec.steps >= MIN_ORACLE_STEPS:
             break
-        rejections["oracle_collision" if rec.collision else "oracle_timeout"] += 1
+        rejections["oracle_too_short" if ok else "oracle_collision" if rec.collision else "oracle_timeout"] += 1
     else:
         raise RuntimeError(f"episode {index}: no pair the oracle solves in {MAX_PAIR_TRIES} tries on {scene}")
     after = Counter(env.rejections)

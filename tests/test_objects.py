@@ -114,7 +114,7 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     r = cli("datagen", "--split", "test", "--scene", "textured_1000", "--episodes", 2, "--resolution", 64, "--goal", "object", "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
     meta = json.loads((out / "meta" / "lvs.json").read_text())
-    assert meta["goal"] == "object" and all(e["extra"]["goal_object"] >= 0 for e in meta["episodes"])
+    assert meta["goal"] == "object" and all(e["extra"]["goal_object"] >= 0 and e["oracle_steps"] >= 3 for e in meta["episodes"])
     ds = LeRobotDataset("lvs/obj", root=out, video_backend="pyav")
     fr = ds[0]
     assert list(fr["observation.goal_box"].numpy()) == meta["episodes"][0]["extra"]["goal_box"]
