@@ -488,4 +488,7 @@ def _merge(cfg: DatagenConfig, mode: str) -> Path:
 
 def _default_argv(cfg: DatagenConfig) -> list[str]:
     return ["lvs", "datagen", "--out", str(cfg.out), "--split", cfg.split, "--episodes", str(cfg.episodes),
-            "--seed", str(cfg.seed), "--resolution", str(cfg.resolution), *(["--goal", cfg.goal] if cfg.goal != "view" else [])]
+            "--seed", str(cfg.seed), "--resolution", str(cfg.resolution), *(["--goal", cfg.goal] if cfg.goal != "view" else []),
+            *([a for sid in cfg.scenes for a in ("--scene", sid)] if cfg.scenes != default_scene_ids(cfg.split) else []),
+            *(["--max-steps", str(cfg.max_steps)] if cfg.max_steps != DEFAULT_MAX_STEPS else []),
+            *(["--shard-size", str(cfg.shard_size)] if cfg.shard_size != 10 else [])]

@@ -119,7 +119,8 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     fr = ds[0]
     assert list(fr["observation.goal_box"].numpy()) == meta["episodes"][0]["extra"]["goal_box"]
     assert int(fr["observation.goal_object"]) == meta["episodes"][0]["extra"]["goal_object"]
-    assert "object crops" in (out / "README.md").read_text()
+    card = (out / "README.md").read_text()
+    assert "object crops" in card and "--scene textured_1000" in card  # the card's command makes this dataset
     ev = tmp_path / "ev"
     r = cli("eval", "--dataset", out, "--out", ev, "--method", "oracle", "--method", "ibvs@box0.3")
     assert r.returncode == 0, r.stderr[-2000:]
