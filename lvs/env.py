@@ -137,6 +137,8 @@ class ServoNavEnv(gym.Env):
     def sample_episode(self, rng: np.random.Generator, scene: str | None = None) -> Episode:
         """A start/goal pair with the paper's rules and at least 1/256 image overlap."""
         need = min_overlap(self.resolution, self.resolution)
+        # the goal kind is drawn once per episode (not per try: object tries fail more often)
+        want_object = self.goal_kind == "object" or (self.goal_kind == "mixed" and rng.random() < 0.5)
         for _ in range(self.max_sample_tries):
             sid = scene or self.scene_ids[int(rng.integers(len(self.scene_ids)))]
             world = self.world_for(sid)
@@ -152,7 +154,7 @@ class ServoNavEnv(gym.Env):
             srgb, ds = world.render(start)
             cmap = correspondence_map(ds, start, dg, goal, world.intrinsics)
             extra = {}
-            if self.goal_kind == "object" or (self.goal_kind == "mixed" and furniture(world.scene) and rng.random() < 0.5):
+            if want_object and furniture(world.scene):  # mixed: a view goal where there is no furniture
                 extra = self._sample_object(world, goal, dg, (start, ds), cmap, need, rng)
                 if extra is None:
                     continue

@@ -157,3 +157,10 @@ def test_finetune_goal_reaches_the_training_env(tmp_path):
         FinetuneConfig(out=tmp_path / "o", model="lvs", goal="object")  # the default train scenes include nontextured ones
     r = cli("finetune", "--model", "lvs", "--goal", "objects", "--out", tmp_path / "x")
     assert r.returncode == 2 and "unknown --goal" in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_mixed_goals_are_about_half_crops_where_there_is_furniture():
+    env = ServoNavEnv(scenes=[SCENE], resolution=64, goal="mixed")
+    n = sum("goal_object" in env.sample_episode(np.random.default_rng(i)).extra for i in range(40))
+    env.close()
+    assert 12 <= n <= 28  # drawn once per episode: failed object tries do not turn into view goals
