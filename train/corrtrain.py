@@ -56,11 +56,6 @@ class CorrTrainConfig:
     """Steps between checkpoints."""
     augment: bool = True
     """Mirror and colour augmentation."""
-    init: Path | None = None
-    """Start from this estimator run's weights (and its model settings) instead of a random initialisation."""
-    hard_pairs: float | None = None
-    """Draw frames with probability proportional to overlap**-H (its co-visible share of the image): more of the
-    small overlaps, where matching is hardest and the policy decides. None: uniformly."""
 
     def __post_init__(self):
         from lvs.dataset import check_view_goals, dataset_meta
@@ -85,15 +80,6 @@ class CorrTrainConfig:
                 raise UserError(f"--val {self.val} is {vmeta['resolution']}x{vmeta['resolution']} but --dataset is {res}x{res}; "
                                 "use datasets of one resolution")
             not_test("--val", self.val, vmeta["split"])
-        if self.init is not None:
-            from lvs.corrnet import read_config
-
-            self.init = Path(self.init)
-            self.model = CorrConfig.from_dict(read_config(self.init, "--init")["model"])
-            if self.model.resolution != res:
-                raise UserError(f"--init {self.init} was trained at {self.model.resolution}x{self.model.resolution} but --dataset is {res}x{res}")
-        if self.hard_pairs is not None and self.hard_pairs < 0:
-            raise UserError(f"--hard-pairs must be >= 0, got {self.hard_pairs}")
         self.model = CorrConfig.from_dict({**asdict(self.model), "resolution": res})
 
     def identity(self) -> dict:
@@ -193,19 +179,10 @@ def run(cfg: CorrTrainConfig) -> Path:
     checkpoints = Checkpoints(run_dir, "step")
     ck = checkpoints.latest() if resuming else None
     state = checkpoints.load(ck, opt, {"model": net}) if ck is not None else {"step": 0, "best": None}
-    if ck is None and cfg.init is not None:
-        from safetensors.torch import load_file
-
-        net.load_state_dict(load_file(str(cfg.init / "model.safetensors"), device=cfg.device))
     step, best = int(state["step"]), state.get("best")
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict()})
 
     data = TrainData.load(cfg.dataset)
-    draw = None
-    if cfg.hard_pairs:
-        share = np.array([float(c[..., 2].mean()) for c in data.corr]).clip(1 / 256, 1.0)
-        draw = share ** -cfg.hard_pairs
-        draw /= draw.sum()
     val = TrainData.load(cfg.val) if cfg.val else None
     vframes = None
     if val is not None:
@@ -216,7 +193,7 @@ def run(cfg: CorrTrainConfig) -> Path:
     try:
         while step < cfg.steps:
             rng = np.random.default_rng([cfg.seed, step])  # the batch of step s is fixed: resume-exact
-            idx = rng.choice(len(data), size=cfg.batch_size, replace=False, p=draw)
+            idx = rng.choice(len(data), size=cfg.batch_size, replace=False)
             cur, goal, gt = batch(data, idx, rng if cfg.augment else None, cfg.device)
             terms = loss_terms(net(cur, goal), gt, cfg.valid_weight)
             loss = terms["loss"]
