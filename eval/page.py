@@ -145,7 +145,8 @@ def eval_table(results: dict) -> list[list[str]]:
     head = ["method", "seeds", "success (mean ± sd over seeds)", "each seed [95% Wilson]", "short", "long", "SPL",
             "collisions"]
     ref_cols = paper_reference(suite, None, None)[0]
-    rows = [head + [f"paper {c}" for c in ref_cols]]
+    obj = any("object_success_rate" in m for m in results["methods"].values())  # object-goal episodes (lvs.objects)
+    rows = [head + ["object reached"] * obj + [f"paper {c}" for c in ref_cols]]
     for g in group(results):
         a = aggregate(g)
         spread = f" ± {_pct(a['sd'])} (range {_pct(a['min'])}–{_pct(a['max'])})" if a["n"] > 1 else ""
@@ -154,7 +155,8 @@ def eval_table(results: dict) -> list[list[str]]:
         eps = sum(s["episodes"] for s in g.summaries)
         ref = paper_reference(suite, g.method, g.summaries[0])[1]
         rows.append([g.label, str(a["n"]), _pct(a["mean"]) + spread, _seed_cell(g), mean("success_rate_short"),
-                     mean("success_rate_long"), f"{aggregate(g, 'spl')['mean']:.3f}", f"{coll} / {eps}", *ref])
+                     mean("success_rate_long"), f"{aggregate(g, 'spl')['mean']:.3f}", f"{coll} / {eps}",
+                     *[mean("object_success_rate") if "object_success_rate" in g.summaries[0] else "–"] * obj, *ref])
     return rows
 
 

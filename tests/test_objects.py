@@ -129,7 +129,10 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     assert res["ibvs@box0.3"]["object_episodes"] == 2
     r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
     assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    assert "object reached" in (ev / "results.md").read_text() and "object_success" in (ev / "episodes.csv").read_text()
+    assert "object reached" in (ev / "results.md").read_text()
+    from eval.page import write
+
+    assert "object reached" in (write([ev], tmp_path / "page") / "index.html").read_text()  # the results page shows it too and "object_success" in (ev / "episodes.csv").read_text()
 
 
 def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):

@@ -12,7 +12,7 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
     demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), and an evaluation against the oracle and IBVS on the held-out test episodes (with videos). Rerunning reuses the datasets and resumes the runs."""
+    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
@@ -63,7 +63,14 @@ def demo(
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
+    typer.echo("[demo] object goals: the target is a furniture piece's crop (the goal view black outside its box; README), "
+               "8 test episodes on a textured scene; the policy was trained on view goals only")
+    obj = out / "test-object-128"
+    if not (obj / "meta" / "lvs.json").exists():
+        run_datagen(DatagenConfig(out=obj, split="test", episodes=8, seed=0, workers=1, goal="object", scenes=[scene_id("textured", 1000)]))
+    ores = run_eval(EvalConfig(dataset=obj, out=out / "eval-object", methods=["oracle", "ibvs", str(ft_dir)], overwrite=True, video=1))
+    typer.echo(markdown_table(ores), nl=False)
     from eval.page import write as write_page
 
-    page = write_page([out / "eval", out / "eval-corr", run_dir, ft_dir], out / "report", overwrite=True)
+    page = write_page([out / "eval", out / "eval-corr", out / "eval-object", run_dir, ft_dir], out / "report", overwrite=True)
     typer.echo(f"[demo] results page (open in a browser): {page / 'index.html'}")
