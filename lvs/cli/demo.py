@@ -45,7 +45,7 @@ def demo(
     typer.echo(f"[demo] finetune lvs online with DQN from the pretrained run, {demo_finetune_steps} updates")
     run_finetune(FinetuneConfig(out=ft_dir, init=run_dir, steps=demo_finetune_steps, val=sets["val"],
                                 eval_every=max(demo_finetune_steps // 3, 1), checkpoint_every=max(demo_finetune_steps // 3, 1),
-                                learning_starts=500, buffer_size=10000, compile=False))  # compiling costs more than it saves here
+                                learning_starts=500, buffer_size=10000))
     evs = [r for r in read_metrics(ft_dir) if "eval_success_rate" in r]
     typer.echo(f"  val success {evs[0]['eval_success_rate']:.1%} before, {evs[-1]['eval_success_rate']:.1%} after "
                f"(learning curve: {ft_dir / 'learning_curve.png'})")
