@@ -10,7 +10,7 @@ import typer
 
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
-    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1500,
+    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1200,
 ) -> None:
     """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
@@ -52,7 +52,8 @@ def demo(
     corr = Path(__file__).resolve().parents[2] / "models" / "corr-128"
     typer.echo(f"[demo] servo from RGB alone: the correspondence estimator {corr.name} (models/; trained by "
                "`lvs pretrain --model corr`, README) against DIS and SIFT on the test frames")
-    cres = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval-corr", methods=[f"corr:{corr}"], suite="corr", overwrite=True))
+    cres = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval-corr", methods=[f"corr:{corr}"], suite="corr", overwrite=True,
+                               episodes=8))  # the frames of 8 episodes: enough to tell the methods apart here
     from eval.corrsuite import markdown
 
     typer.echo(markdown(cres), nl=False)
@@ -68,9 +69,10 @@ def demo(
     obj = out / "test-object-128"
     if not (obj / "meta" / "lvs.json").exists():
         run_datagen(DatagenConfig(out=obj, split="test", episodes=8, seed=0, workers=1, goal="object", scenes=[scene_id("textured", 1000)]))
-    ores = run_eval(EvalConfig(dataset=obj, out=out / "eval-object", methods=["oracle", "ibvs", str(ft_dir)], overwrite=True, video=1))
+    ores = run_eval(EvalConfig(dataset=obj, out=out / "eval-object", methods=["oracle", str(ft_dir)], overwrite=True, video=1))
     typer.echo(markdown_table(ores), nl=False)
+    typer.echo(f"  video: {out / 'eval-object' / 'videos'} (another test set, so not on the page below: a page reports one test set)")
     from eval.page import write as write_page
 
-    page = write_page([out / "eval", out / "eval-corr", out / "eval-object", run_dir, ft_dir], out / "report", overwrite=True)
+    page = write_page([out / "eval", out / "eval-corr", run_dir, ft_dir], out / "report", overwrite=True)
     typer.echo(f"[demo] results page (open in a browser): {page / 'index.html'}")
