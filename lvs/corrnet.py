@@ -15,8 +15,8 @@ estimator therefore matches *globally*, as GMFlow does, and predicts co-visibili
    local correlation of each current feature with the warped ones around it (PWC-Net's cost
    volume), a soft-argmax over that window and a small conv head giving
    a residual offset and the co-visibility logit.
-5. The 1/4 offsets and validity are bilinearly upsampled to H x W; pixels with validity < 0.5 get
-   ``valid = 0, du = dv = 0`` as the contract says.
+5. The 1/4 offsets and validity are bilinearly upsampled to H x W; pixels with validity below the
+   threshold (0.5; ``@validP`` in ``lvs eval``) get ``valid = 0, du = dv = 0`` as the contract says.
 
 The goal image is fixed over an episode, so :class:`Estimator` keeps its backbone features and only
 the current image goes through the backbone at each step. torch is imported by the functions that
@@ -197,14 +197,16 @@ def build(cfg: CorrConfig):
     return _modules()(cfg)
 
 
-def to_map(out: dict, resolution: int) -> np.ndarray:
-    """The network's output -> (B, H, W, 3) float32 maps of CONTRACTS §2 (bilinear upsampling)."""
+def to_map(out: dict, resolution: int, threshold: float = 0.5) -> np.ndarray:
+    """The network's output -> (B, H, W, 3) float32 maps of CONTRACTS §2 (bilinear upsampling);
+    pixels whose co-visibility probability is below ``threshold`` are invalid."""
     import torch
     import torch.nn.functional as Fn
 
     with torch.no_grad():
         flow = Fn.interpolate(out["flow"].float(), size=(resolution, resolution), mode="bilinear", align_corners=False)
-        valid = Fn.interpolate(out["valid_logit"].float(), size=(resolution, resolution), mode="bilinear", align_corners=False) > 0
+        logit = math.log(threshold / (1.0 - threshold))
+        valid = Fn.interpolate(out["valid_logit"].float(), size=(resolution, resolution), mode="bilinear", align_corners=False) > logit
         m = torch.cat([flow * valid, valid.float()], 1).permute(0, 2, 3, 1)
     return np.ascontiguousarray(m.cpu().numpy())
 
@@ -227,7 +229,8 @@ class Estimator:
     """A trained estimator, ready to servo: ``estimate(rgb, goal_rgb)`` gives the H x W x 3 map.
     The goal image's backbone features are kept until a new goal image arrives."""
 
-    def __init__(self, run: Path, resolution: int | None = None, device: str = "cpu", what: str = "correspondence run"):
+    def __init__(self, run: Path, resolution: int | None = None, device: str = "cpu", what: str = "correspondence run",
+                 threshold: float = 0.5):
         import torch
         from safetensors.torch import load_file
 
@@ -244,7 +247,7 @@ class Estimator:
             raise UserError(f"{self.run / 'model.safetensors'} is missing or corrupt ({type(e).__name__}); "
                             "rerun the `lvs pretrain --model corr` command that wrote it") from None
         self.net.to(device).eval()
-        self.device = device
+        self.device, self.threshold = device, float(threshold)
         self._goal_key, self._goal_feat = None, None
         self._torch = torch
 
@@ -262,7 +265,7 @@ class Estimator:
         with torch.inference_mode():
             g = self._goal(goal_rgb)
             c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
-            return to_map(self.net.match(c, g), rgb.shape[0])[0]
+            return to_map(self.net.match(c, g), rgb.shape[0], self.threshold)[0]
 
     def estimate_batch(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) maps of B pairs (no goal caching)."""
@@ -270,4 +273,4 @@ class Estimator:
         with torch.inference_mode():
             a = self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb)).to(self.device))
             b = self.net.normalise(torch.from_numpy(np.ascontiguousarray(goal_rgb)).to(self.device))
-            return to_map(self.net(a, b), rgb.shape[1])
+            return to_map(self.net(a, b), rgb.shape[1], self.threshold)

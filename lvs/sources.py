@@ -120,6 +120,7 @@ class CorrespondenceSource:
     estimate: str = "gt"  # gt | dis | sift | corr
     mirror: bool = False  # test-time augmentation: average the outputs on the input and its mirror image
     corr_run: str | None = None  # the estimator run of estimate == "corr"
+    valid: float = 0.5  # estimate == "corr": the co-visibility probability above which a pixel is valid
 
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
@@ -135,7 +136,7 @@ class CorrespondenceSource:
         if self.estimate == "corr" and self._estimator is None:
             from lvs.corrnet import Estimator
 
-            self._estimator = Estimator(Path(self.corr_run), resolution, what="@corr:")
+            self._estimator = Estimator(Path(self.corr_run), resolution, what="@corr:", threshold=self.valid)
 
     def reset(self) -> None:
         """A new episode (a new goal image)."""
@@ -163,10 +164,12 @@ class CorrespondenceSource:
                     read_config(Path(src.corr_run), "@corr:")  # a run that is not an estimator fails here
                 elif o == "mirror":
                     src.mirror = True
+                elif o.startswith("valid") and 0 < float(o[5:]) < 1:
+                    src.valid = float(o[5:])
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN or @mirror") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1) or @mirror") from None
         return src
 
     @property
@@ -180,6 +183,8 @@ class CorrespondenceSource:
             parts.append(f"smooth{self.smooth}")
         if self.mirror:
             parts.append("mirror")
+        if self.valid != 0.5:
+            parts.append(f"valid{self.valid:g}")
         return "@".join(parts)
 
     def apply(self, obs: dict, rng: np.random.Generator | None) -> np.ndarray:

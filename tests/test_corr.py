@@ -53,6 +53,18 @@ def test_map_follows_the_contract_and_goal_caching_changes_nothing(corr_run, tin
     assert np.all(maps[..., :2][invalid] == 0)
     one = np.stack([est.estimate(r, g) for r, g in zip(rgb, goal)])  # goal features cached within an episode
     np.testing.assert_allclose(one, maps, atol=1e-3)
+    # @validP: a lower co-visibility threshold keeps every pixel the default keeps, with the same offsets
+    from lvs.errors import UserError
+    from lvs.sources import CorrespondenceSource
+
+    src = CorrespondenceSource.parse([f"corr:{corr_run}", "valid0.2"])
+    src.load(data.resolution)
+    loose = src._estimator.estimate_batch(rgb, goal)
+    kept = maps[..., 2] > 0.5
+    assert (loose[..., 2][kept] == 1).all() and loose[..., 2].sum() >= maps[..., 2].sum() and src.tag.endswith("valid0.2")
+    np.testing.assert_allclose(loose[..., :2][kept], maps[..., :2][kept], atol=1e-3)
+    with pytest.raises(UserError, match="@validP"):
+        CorrespondenceSource.parse(["valid1.5"])
 
 
 def test_training_lowers_the_end_point_error_on_a_fixed_batch(tiny_datasets):
