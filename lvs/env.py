@@ -252,12 +252,12 @@ class ServoNavEnv(gym.Env):
             "correspondence": cmap,
         }
 
-    def _info(self, success: bool, done: bool = False) -> dict:
+    def _info(self, success: bool, outcome: dict | None = None) -> dict:
+        """``outcome``: the object outcome (``object_outcome``) to report, at the end of an object-goal episode."""
         extra = {} if self._estimator is None else {"correspondence_gt": self._gt_map}
         if self._object is not None:
             extra["goal_object"], extra["goal_box"] = self._object[0], self._box
-            if done:
-                extra.update(self.object_outcome())
+            extra.update(outcome or {})
         return {
             **extra,
             "pose": self.pose,
@@ -298,7 +298,7 @@ class ServoNavEnv(gym.Env):
             # the robot stops where it was; the episode ends as a failure with reward 0
             self.collided = True
             obs = self._observe()
-            return obs, 0.0, True, False, self._info(success=False, done=True)
+            return obs, 0.0, True, False, self._info(success=False, outcome=self.object_outcome())
         self.pose = new
         d = self._dist_fn(self.pose, self.goal)
         reward = self._reward_fn(self._d, d, self.d_init)
@@ -306,11 +306,12 @@ class ServoNavEnv(gym.Env):
         success = is_success(self.pose, self.goal)
         obs = self._observe()
         # a view goal is reached at the goal position; an object goal when the view frames the object as the crop does
-        done = success if self._object is None else self.object_outcome()["object_success"]
+        outcome = self.object_outcome()  # {} for a view goal
+        done = outcome["object_success"] if outcome else success
         if done:
             reward += self.success_bonus
         truncated = (not done) and self.steps >= self.max_steps
-        return obs, float(reward), bool(done), bool(truncated), self._info(success=success, done=done or truncated)
+        return obs, float(reward), bool(done), bool(truncated), self._info(success=success, outcome=outcome if done or truncated else None)
 
     def render(self):
         if self.render_mode == "rgb_array" and self.episode is not None:

@@ -65,8 +65,8 @@ def run_episode(env, controller: Controller, episode: Episode, on_step: StepHook
     rec.steps = info["steps"]
     rec.final_position_error_m = position_error(info["pose"], info["goal"])
     rec.final_heading_error_rad = heading_error(info["pose"], info["goal"])
-    if info.get("goal_object") is not None:
-        rec.object_success = bool(env.object_outcome()["object_success"])
+    if info.get("goal_object") is not None:  # the env reports it when the episode ends; a controller's STOP ends it here
+        rec.object_success = bool(info["object_success"] if "object_success" in info else env.object_outcome()["object_success"])
     return rec
 
 
