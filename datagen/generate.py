@@ -19,14 +19,12 @@ import contextlib
 import fcntl
 import json
 import math
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import sys
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +34,6 @@ from lvs import features as F
 from lvs.camera import CAMERA_HEIGHT, check_resolution
 from lvs.errors import UserError
 from lvs.dataset import GENERATOR
-from lvs.proc import die_with_parent
 from lvs.geometry import ACTIONS, DEFAULT_MAX_STEPS, d_polar, range_class
 from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
 
@@ -59,6 +56,8 @@ class DatagenConfig:
     scenes: list[str] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
     goal: str = "view"  # view | object (a furniture crop, lvs.objects) | mixed (half object where there is furniture)
+    backend: str = "local"  # local (process pool) | ray (Ray tasks, lvs.backend): the same data either way
+    ray_address: str | None = None
 
     def __post_init__(self):
         self.out = Path(self.out)
@@ -203,7 +202,7 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
         video_backend=F.VIDEO_BACKEND,
     )
     episodes, rejections = [], Counter()
-    timing = {"start": time.time(), "simulate_s": 0.0, "write_s": 0.0, "frames": 0}
+    timing = {"start": time.time(), "simulate_s": 0.0, "write_s": 0.0, "frames": 0, "pid": os.getpid()}
     for i in cfg.shard_range(k):
         t0 = time.perf_counter()
         ep, frames, rej = generate_episode(env, oracle, cfg, i)
@@ -217,7 +216,7 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
         episodes.append({"episode_index": i, **ep.to_dict()})
         rejections.update(rej)
         if report is not None:
-            report(len(frames), dict(rej))
+            report(i, len(frames), dict(rej))
     t1 = time.perf_counter()
     ds.finalize()
     timing["write_s"] += time.perf_counter() - t1
@@ -228,7 +227,6 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
 
 
 _ENV = None
-_QUEUE = None
 
 
 def _worker_env(cfg: DatagenConfig):
@@ -238,20 +236,6 @@ def _worker_env(cfg: DatagenConfig):
     if _ENV is None or _ENV.resolution != cfg.resolution or _ENV.goal_kind != cfg.goal:
         _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps, goal=cfg.goal)
     return _ENV
-
-
-def _init_worker(q) -> None:
-    global _QUEUE
-    die_with_parent()
-    quiet_libraries().__enter__()  # a pool worker process of its own: quiet for its whole life
-    _QUEUE = q
-
-
-def _pool_task(args) -> int:
-    cfg_dict, k = args
-    cfg = DatagenConfig(**cfg_dict)
-    write_shard(cfg, k, report=lambda n, rej: _QUEUE.put((n, rej)))
-    return k
 
 
 # --------------------------------------------------------------------------- run
@@ -362,85 +346,55 @@ def quiet_libraries():
 
 
 def run(cfg: DatagenConfig) -> Path:
-    with quiet_libraries():
+    from lvs.backend import check_backend, ray_session
+
+    check_backend(cfg.backend, cfg.ray_address)
+    with quiet_libraries(), (ray_session(cfg.ray_address, cfg.workers) if cfg.backend == "ray" else contextlib.nullcontext()):
         return _run(cfg)
 
 
 def _run(cfg: DatagenConfig) -> Path:
+    from datagen.parallel import run_shards
+
     mode = check_out(cfg)
     lock = _prepare_work(cfg)
     try:
         pending = [k for k in range(cfg.n_shards) if not (cfg.work / _shard_name(k)).exists()]
         done_eps = cfg.episodes - sum(len(cfg.shard_range(k)) for k in pending)
         bar = _progress(cfg, done_eps)
-        stats = {"frames": 0, "rej": Counter(), "eps": 0, "t0": time.perf_counter()}
+        stats = {"frames": 0, "rej": Counter(), "seen": set(), "t0": time.perf_counter()}
 
-        def report(n_frames, rej):
+        def report(episode, n_frames, rej):
+            if episode in stats["seen"]:  # a retried shard reports its episodes again
+                return
+            stats["seen"].add(episode)
             stats["frames"] += n_frames
-            stats["eps"] += 1
             stats["rej"].update(rej)
             dt = max(time.perf_counter() - stats["t0"], 1e-9)
-            tried = stats["eps"] + sum(stats["rej"].values())
+            tried = len(stats["seen"]) + sum(stats["rej"].values())
             bar.update(1)
             bar.set_postfix(fps=f"{stats['frames'] / dt:.0f}", rejected=f"{sum(stats['rej'].values()) / tried:.0%}")
 
         if pending:
-            if cfg.workers == 1 or len(pending) == 1:
-                for k in pending:
-                    write_shard(cfg, k, report)
-            else:
-                _run_pool(cfg, pending, report)
+            run_shards(cfg, pending, report)
         bar.close()
         return _merge(cfg, mode)
     finally:
         lock.close()
 
 
-def _run_pool(cfg: DatagenConfig, pending: list[int], report) -> None:
-    ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    cfg_dict = {k: v for k, v in asdict(cfg).items()}
-    cfg_dict["out"] = str(cfg.out)
-    pool = ctx.Pool(min(cfg.workers, len(pending)), initializer=_init_worker, initargs=(q,))
-    try:
-        res = pool.map_async(_pool_task, [(cfg_dict, k) for k in pending], chunksize=1)
-        while True:
-            try:
-                report(*q.get(timeout=0.2))
-            except queue.Empty:
-                if res.ready():
-                    break
-        while not q.empty():
-            report(*q.get())
-        res.get()  # re-raises a worker's exception
-        pool.close()
-    except BaseException:
-        pool.terminate()
-        raise
-    finally:
-        pool.join()
-    q.close()
-    q.join_thread()
-
-
 def _merge(cfg: DatagenConfig, mode: str) -> Path:
-    from lerobot.datasets.aggregate import aggregate_datasets
-
     from datagen.card import write_card
+    from datagen.merge import merge_shards
+    from datagen.parallel import run_all
 
     shards = [cfg.work / _shard_name(k) for k in range(cfg.n_shards)]
     merged = cfg.work / "merged"
     shutil.rmtree(merged, ignore_errors=True)
     t_merge = time.perf_counter()
-    aggregate_datasets(
-        repo_ids=[f"lvs/{cfg.split}-{s.name}" for s in shards],
-        aggr_repo_id=f"lvs/{cfg.out.name}",
-        roots=shards,
-        aggr_root=merged,
-        # one parquet file per shard: packing would pd.concat the H x W x 3 correspondence column,
-        # which pandas cannot do for the Array3D extension dtype
-        concatenate_data=False,
-    )
+    # LeRobot's aggregation with the data files re-indexed in parallel (datagen/merge.py); one
+    # parquet file per shard, as aggregate_datasets(concatenate_data=False) writes
+    merge_shards(shards, [f"lvs/{cfg.split}-{s.name}" for s in shards], f"lvs/{cfg.out.name}", merged, run_all(cfg))
     episodes, rejections, timings = [], Counter(), []
     for s in shards:
         meta = json.loads((s / "meta" / "lvs_shard.json").read_text())

@@ -23,6 +23,7 @@ from eval.ibvs import DEPTHS, FEATURES, IBVS
 from lvs.metrics import summarize
 from lvs.controllers import Oracle
 from lvs.errors import UserError
+from lvs.rollout import run_episode
 
 IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 
@@ -117,6 +118,9 @@ class EvalConfig:
     overwrite: bool = False
     suite: str | None = None
     video: int = 0  # record the first N episodes of every method as videos/<method>.mp4
+    backend: str = "local"  # local (this process) | ray (chunks of one method's episodes as Ray tasks)
+    ray_address: str | None = None
+    workers: int = 1  # CPUs of the local Ray instance (--backend ray without --ray-address)
 
     def __post_init__(self):
         self.dataset, self.out = Path(self.dataset), Path(self.out)
@@ -130,6 +134,8 @@ class EvalConfig:
             raise UserError(f"--video must be 0 or more episodes, got {self.video}")
         if self.episodes is not None and self.episodes <= 0:
             raise UserError(f"--episodes must be positive, got {self.episodes}")
+        if self.workers < 1:
+            raise UserError(f"--workers must be >= 1, got {self.workers}")
 
 
 def _check_out(cfg: EvalConfig) -> None:
@@ -145,6 +151,11 @@ def _check_out(cfg: EvalConfig) -> None:
 
 def run(cfg: EvalConfig) -> dict:
     """Evaluate every method; write the outputs; return the results dict."""
+    from lvs.backend import check_backend
+
+    check_backend(cfg.backend, cfg.ray_address)
+    if cfg.suite == "corr" and cfg.backend != "local":
+        raise UserError("--suite corr scores frames in one process; drop --backend ray")
     if cfg.suite == "corr":
         from eval.corrsuite import run as run_corr
 
@@ -153,7 +164,6 @@ def run(cfg: EvalConfig) -> dict:
 
     from lvs.dataset import dataset_id, load_episodes
     from lvs.env import ServoNavEnv
-    from lvs.rollout import run_episode
     from train.policy import PolicyController
 
     eset = load_episodes(cfg.dataset, cfg.episodes)
@@ -167,57 +177,49 @@ def run(cfg: EvalConfig) -> dict:
         n = m if (m.startswith("oracle") or m.startswith("ibvs")) else c.name + (f"@box{sigma:g}" if sigma else "")
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
-    env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
                "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
-    rows, records_by, videos = [], {}, {}
-    for method, name, ctrl, (_, sigma) in zip(cfg.methods, names, controllers, noise):
-        env.box_noise = sigma
-        recs = []
-        t0 = time.perf_counter()
-        recorder = None
-        if cfg.video:
-            from eval.video import EpisodeRecorder
+    jobs = [(m, n, sigma) for m, n, (_, sigma) in zip(cfg.methods, names, noise)]
+    tmp_videos = cfg.out.parent / f".{cfg.out.name}.videos-tmp"  # beside --out (which may hold old results until the end)
+    if cfg.backend == "ray":
+        from eval.parallel import run_ray
 
-            recorder = EpisodeRecorder(Path(videos.setdefault(name, f"videos/{name.replace('/', '_')}.mp4")))
-        for i, ep in enumerate(tqdm(episodes, desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)):
-            hook = None
-            if recorder is not None and i < cfg.video:
-                recorder.caption = f"{name}  episode {i} ({ep.scene}, {ep.range})"
-                hook = recorder.on_step
-            rec = run_episode(env, ctrl, ep, on_step=hook)
-            if hook is not None:
-                recorder.end_episode()
-            recs.append(rec)
-            rows.append({"method": name, "episode": i, "scene": ep.scene, "range": ep.range, "success": int(rec.success),
-                         "collision": int(rec.collision), "stopped": int(rec.stopped), "steps": rec.steps,
-                         "oracle_steps": ep.oracle_steps, "final_position_error_m": round(rec.final_position_error_m, 4),
-                         "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
-                         "path_length_m": round(rec.path_length, 3),
-                         "object_success": "" if rec.object_success is None else int(rec.object_success)})
+        scored = run_ray(cfg, jobs, len(episodes), tmp_videos)
+    else:
+        env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
+        scored = {}
+        for (method, name, sigma), ctrl in zip(jobs, controllers):
+            bar = tqdm(total=len(episodes), desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)
+            t0 = time.perf_counter()
+            recs, rows, video = score_episodes(env, ctrl, name, sigma, episodes, range(len(episodes)), cfg.video,
+                                               tmp_videos, on_episode=lambda *_: bar.update(1))
+            bar.close()
+            scored[name] = (recs, rows, video, time.perf_counter() - t0)
+        env.close()
+    rows, records_by, videos = [], {}, {}
+    for (method, name, _), ctrl in zip(jobs, controllers):
+        recs, method_rows, video, seconds = scored[name]
+        rows += method_rows
         summary = summarize(recs)
         if isinstance(ctrl, PolicyController):
             summary["model"] = ctrl.cfg.name
-        summary["seconds"] = round(time.perf_counter() - t0, 1)
+        summary["seconds"] = round(seconds, 1)
         summary["method"] = method
         results["methods"][name] = summary
         records_by[name] = recs
-        if recorder is not None:
-            # written beside --out (which may hold old results until the end), moved in at the end
-            recorder.path = cfg.out.parent / f".{cfg.out.name}.videos-tmp" / recorder.path.name
-            recorder.close()
-    env.close()
+        if video:
+            videos[name] = f"videos/{video}"
     if cfg.out.exists() and cfg.overwrite:
         shutil.rmtree(cfg.out)
     cfg.out.mkdir(parents=True, exist_ok=True)
     if videos:
         (cfg.out / "videos").mkdir(exist_ok=True)
         for name, rel in videos.items():
-            src = cfg.out.parent / f".{cfg.out.name}.videos-tmp" / Path(rel).name
+            src = tmp_videos / Path(rel).name
             if src.exists():
                 os.replace(src, cfg.out / rel)
                 results["methods"][name]["video"] = rel
-        shutil.rmtree(cfg.out.parent / f".{cfg.out.name}.videos-tmp", ignore_errors=True)
+    shutil.rmtree(tmp_videos, ignore_errors=True)
     (cfg.out / "results.json").write_text(json.dumps(results, indent=1))
     with open(cfg.out / "episodes.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -231,6 +233,42 @@ def run(cfg: EvalConfig) -> dict:
     (cfg.out / "results.md").write_text(md)
     _plots(cfg.out, results, records_by, episodes)
     return results
+
+
+def score_episodes(env, ctrl, name: str, sigma: float, episodes: list, indices, n_video: int, video_dir: Path,
+                   on_episode=None) -> tuple[list, list, str | None]:
+    """Run ``ctrl`` on ``episodes[i]`` for ``i in indices`` (object goals: detector noise ``sigma``);
+    the first ``n_video`` episodes are also recorded to ``video_dir``. Returns the records, the
+    episodes.csv rows and the video's file name (or None). Used by both backends."""
+    env.box_noise = sigma
+    recorder, video = None, None
+    if n_video and any(i < n_video for i in indices):
+        from eval.video import EpisodeRecorder
+
+        video = f"{name.replace('/', '_')}.mp4"
+        recorder = EpisodeRecorder(video_dir / video)
+    recs, rows = [], []
+    for i in indices:
+        ep = episodes[i]
+        hook = None
+        if recorder is not None and i < n_video:
+            recorder.caption = f"{name}  episode {i} ({ep.scene}, {ep.range})"
+            hook = recorder.on_step
+        rec = run_episode(env, ctrl, ep, on_step=hook)
+        if hook is not None:
+            recorder.end_episode()
+        recs.append(rec)
+        rows.append({"method": name, "episode": i, "scene": ep.scene, "range": ep.range, "success": int(rec.success),
+                     "collision": int(rec.collision), "stopped": int(rec.stopped), "steps": rec.steps,
+                     "oracle_steps": ep.oracle_steps, "final_position_error_m": round(rec.final_position_error_m, 4),
+                     "final_heading_error_rad": round(rec.final_heading_error_rad, 4),
+                     "path_length_m": round(rec.path_length, 3),
+                     "object_success": "" if rec.object_success is None else int(rec.object_success)})
+        if on_episode is not None:
+            on_episode(name, i)
+    if recorder is not None and recorder.close() is None:
+        video = None
+    return recs, rows, video
 
 
 def markdown_table(results: dict) -> str:

@@ -23,5 +23,6 @@ else
 fi
 if [ -n "$PY" ]; then export UV_PYTHON="$PY"; export UV_PYTHON_DOWNLOADS=never; fi
 
-"$UV" sync --frozen ${PY:+--python "$PY"} >&2
+# --inexact: a user who added an extra (uv sync --extra ray) keeps it; LVS_EXTRAS=ray adds it here
+"$UV" sync --frozen --inexact ${LVS_EXTRAS:+--extra "$LVS_EXTRAS"} ${PY:+--python "$PY"} >&2
 echo "$UV"

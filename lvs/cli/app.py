@@ -24,7 +24,7 @@ from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
-from lvs.cli.helptext import BENCH_HELP
+from lvs.cli.helptext import BACKEND_HELP, BENCH_HELP, RAY_ADDRESS_HELP
 from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
 app = typer.Typer(
@@ -124,6 +124,8 @@ def datagen(
         Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes.")
     ] = None,
     goal: Annotated[str, typer.Option(help="view (the goal is a whole view), object (a furniture piece's crop: the goal view black outside its box, the map restricted to it; textured scenes only) or mixed (half object goals where a scene has furniture).")] = "view",
+    backend: Annotated[str, typer.Option(help="Where shards run: " + BACKEND_HELP)] = "local",
+    ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,
 ) -> None:
     """Sample start/goal pairs (overlap >= 1/256 of the image, oracle must succeed), roll out the oracle and write RGB, depth, correspondence, poses and oracle actions as a LeRobot dataset. Rerun the same command to resume after an interruption."""
     from datagen.generate import DatagenConfig, run
@@ -140,7 +142,7 @@ def datagen(
         max_steps=max_steps,
         scenes=list(scene or []),
         argv=["lvs", *sys.argv[1:]] if sys.argv and sys.argv[0].endswith("lvs") else [],
-        goal=goal,
+        goal=goal, backend=backend, ray_address=ray_address,
     )
     path = run(cfg)
     typer.echo(str(path))
@@ -255,12 +257,15 @@ def evaluate(
         Optional[str],
         typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given), corr (correspondence estimators against the GT map: dis, sift and each --method corr:CORR_RUN); the paper's figures are printed beside ours."),
     ] = None,
+    backend: Annotated[str, typer.Option(help="Where chunks of each method's episodes run: " + BACKEND_HELP)] = "local",
+    ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,
+    workers: Annotated[int, typer.Option(help="With --backend ray and no --ray-address: CPUs of the local Ray instance.")] = 2,
 ) -> None:
     """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""
     from eval.runner import EvalConfig, run
 
     cfg = EvalConfig(dataset=dataset, out=out, methods=list(method), episodes=episodes, seed=seed, overwrite=overwrite,
-                     suite=suite, video=video)
+                     suite=suite, video=video, backend=backend, ray_address=ray_address, workers=workers)
     run(cfg)
     typer.echo((out / "results.md").read_text(), nl=False)
 

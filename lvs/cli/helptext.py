@@ -16,3 +16,8 @@ METHOD_HELP = (
 )
 
 BENCH_HELP = "Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."
+BACKEND_HELP = ("local (this machine's processes) or ray (each unit a Ray task with one CPU, retried if its worker dies; "
+                "needs the extra: uv sync --extra ray). The results are the same either way.")
+RAY_ADDRESS_HELP = ("With --backend ray: the cluster's head node HOST:PORT (ray start --head prints it) or auto. "
+                    "Default: start a local Ray instance with --workers CPUs. The output folder must be on a "
+                    "filesystem every node mounts at the same path.")

@@ -1,0 +1,80 @@
+"""``lvs eval --backend ray``: every method's episodes cut into chunks, each chunk a Ray task with
+one CPU (retried if its worker dies). A task builds the env and the controller in its worker
+(kept for the worker's next chunk) and runs its episodes through the same ``score_episodes`` as
+the local backend. Every controller's randomness is seeded per episode, so the outcomes are the
+same as the local run's, whatever the chunking or the number of workers."""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+CHUNK = 25  # episodes per task: small enough to balance a few methods over many workers
+
+_CACHE: dict = {}
+
+
+def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, sigma: float, seed: int,
+                indices: list[int], n_video: int, video_dir: str, progress, token: str):
+    from eval.runner import make_controller, score_episodes
+    from lvs.backend import enter_task
+    from lvs.dataset import load_episodes
+    from lvs.env import ServoNavEnv
+
+    enter_task(token)
+    t0 = time.perf_counter()
+    key = (dataset, n_episodes)
+    if _CACHE.get("key") != key:  # one env per worker process and dataset
+        if "env" in _CACHE:
+            _CACHE["env"].close()
+        eset = load_episodes(Path(dataset), n_episodes)
+        _CACHE.update(key=key, eset=eset, ctrls={},
+                      env=ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps))
+    eset, env = _CACHE["eset"], _CACHE["env"]
+    ctrl = _CACHE["ctrls"].get((method, seed)) or make_controller(method, eset.resolution, seed)
+    _CACHE["ctrls"][(method, seed)] = ctrl
+    recs, rows, video = score_episodes(env, ctrl, name, sigma, eset.episodes, indices, n_video, Path(video_dir),
+                                       on_episode=lambda *item: progress.add.remote(item))
+    return recs, rows, video, time.perf_counter() - t0
+
+
+def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) -> dict:
+    """``jobs``: (method, name, detector noise). Returns name -> (records, rows, video, seconds)."""
+    import ray
+    from tqdm import tqdm
+
+    from lvs.backend import TASK_RETRIES, Progress, drop_token, gather, ray_session, visibility_token
+
+    size = max(cfg.video, min(CHUNK, math.ceil(n / (2 * cfg.workers))))  # the videos come from the first chunk
+    chunks = [list(range(a, min(n, a + size))) for a in range(0, n, size)]
+    folder = video_dir.parent
+    with ray_session(cfg.ray_address, cfg.workers):
+        token = visibility_token(folder)
+        progress = ray.remote(num_cpus=0)(Progress).remote()
+        task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_chunk_task)
+        bar = tqdm(total=n * len(jobs), desc=f"eval {len(jobs)} methods on ray", unit="ep", file=sys.stderr,
+                   dynamic_ncols=True)
+        seen = set()
+
+        def report(name, i):
+            if (name, i) not in seen:  # a retried chunk reports its episodes again
+                seen.add((name, i))
+                bar.update(1)
+
+        refs = [task.remote(str(cfg.dataset), cfg.episodes, method, name, sigma, cfg.seed, idx, cfg.video,
+                            str(video_dir), progress, token) for method, name, sigma in jobs for idx in chunks]
+        try:
+            out = gather(refs, progress, report, folder)
+        finally:
+            drop_token(token)
+            ray.kill(progress)
+            bar.close()
+    scored, k = {}, 0
+    for _, name, _ in jobs:
+        parts = out[k:k + len(chunks)]
+        k += len(chunks)
+        scored[name] = ([r for p in parts for r in p[0]], [r for p in parts for r in p[1]],
+                        next((p[2] for p in parts if p[2]), None), sum(p[3] for p in parts))
+    return scored
