@@ -72,7 +72,7 @@ def ray_session(address: str | None, num_cpus: int):
         if address:
             ray.init(address=address, **kw)
         else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, **kw)
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, **kw)  # never a cluster found on this machine
     except ConnectionError as e:
         raise UserError(f"--ray-address {address}: could not join the Ray cluster ({e}); check `ray status` on the head node") from None
     try:

@@ -233,3 +233,36 @@ print(bar.disable, os.environ.get("TQDM_DISABLE"), logging.getLogger().level == 
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     assert r.stdout.split() == ["False", "None", "True", "True"], r.stdout
+
+
+def test_merge_equals_lerobot_aggregate_datasets(tmp_path):
+    """datagen/merge.py rewrites only the index columns; the dataset it writes must be the one
+    LeRobot's own aggregate_datasets writes from the same shards."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from datagen.generate import DatagenConfig, quiet_libraries, write_shard
+    from datagen.merge import merge_shards
+
+    cfg = DatagenConfig(out=tmp_path / "ds", split="train", episodes=4, seed=2, resolution=RES, shard_size=2)
+    cfg.work.mkdir(parents=True)
+    shards = [cfg.work / f"shard-{k:05d}" for k in range(2)]
+    ids = [f"lvs/s{k}" for k in range(2)]
+    with quiet_libraries():
+        for k in range(2):
+            write_shard(cfg, k)
+        merge_shards(shards, ids, "lvs/ours", tmp_path / "ours", lambda fn, jobs: [fn(*a) for a in jobs])
+        aggregate_datasets(repo_ids=ids, aggr_repo_id="lvs/theirs", roots=shards, aggr_root=tmp_path / "theirs",
+                           concatenate_data=False)
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    files = sorted(p.relative_to(theirs) for p in theirs.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(ours) for p in ours.rglob("*") if p.is_file())
+    assert any(str(f).startswith("data/") for f in files)
+    for f in files:
+        if f.suffix == ".parquet":
+            a, b = pq.read_table(ours / f), pq.read_table(theirs / f)
+            assert a.column_names == b.column_names, f
+            for c in a.column_names:
+                assert a[c].equals(b[c]), (f, c)
+        else:
+            assert json.loads((ours / f).read_text()) == json.loads((theirs / f).read_text()), f
