@@ -16,11 +16,12 @@ def _du(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def _one(root: Path, name: str, episodes: int, workers: int, resolution: int, seed: int) -> dict:
+def _one(root: Path, name: str, episodes: int, workers: int, resolution: int, seed: int, backend: str = "local",
+         shard_size: int | None = None) -> dict:
     out = root / name
     t0 = time.perf_counter()
-    run(DatagenConfig(out=out, split="train", episodes=episodes, seed=seed, resolution=resolution,
-                      workers=workers, shard_size=max(1, episodes // max(workers, 2))))
+    run(DatagenConfig(out=out, split="train", episodes=episodes, seed=seed, resolution=resolution, backend=backend,
+                      workers=workers, shard_size=shard_size or max(1, episodes // max(workers, 2))))
     wall = time.perf_counter() - t0
     meta = json.loads((out / "meta" / "lvs.json").read_text())
     tim = meta["shard_timings"]
@@ -67,3 +68,28 @@ def bench_datagen(episodes: int = 16, resolution: int = 128, seed: int = 0, then
         "two_over_one": round(two["frames_per_s"] / one["frames_per_s"], 3),
     }
     return res if then is None else (res, after)
+
+
+def bench_datagen_backends(episodes: int = 16, resolution: int = 128, seed: int = 0) -> dict:
+    """Frames/s of the local pool (2 workers) beside Ray with 1 and 2 workers (one CPU each), over the
+    generation span (without process or Ray start-up, and without the merge), in one run; the same
+    shards (4 episodes each) everywhere."""
+    root = Path(tempfile.mkdtemp(prefix="lvs-bench-ray-"))
+    try:
+        _one(root, "warmup", 2, 1, resolution, seed + 99)  # imports, texture cache
+        runs = {
+            "local_1_worker": _one(root, "l1", episodes, 1, resolution, seed, shard_size=4),
+            "local_pool_2_workers": _one(root, "l2", 2 * episodes, 2, resolution, seed + 1, shard_size=4),
+            "ray_1_worker": _one(root, "r1", episodes, 1, resolution, seed, "ray", shard_size=4),
+            "ray_2_workers": _one(root, "r2", 2 * episodes, 2, resolution, seed + 1, "ray", shard_size=4),
+        }
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    fps = {k: v["frames_per_s"] for k, v in runs.items()}
+    return {
+        "resolution": resolution,
+        **runs,
+        "ray_2_over_local_pool_2": round(fps["ray_2_workers"] / fps["local_pool_2_workers"], 3),
+        "ray_2_over_ray_1": round(fps["ray_2_workers"] / fps["ray_1_worker"], 3),
+        "local_2_over_local_1": round(fps["local_pool_2_workers"] / fps["local_1_worker"], 3),
+    }

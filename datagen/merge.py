@@ -7,7 +7,11 @@ objects (our 128 x 128 x 3 correspondence maps become nested lists), adds the ep
 offsets, and rebuilds and re-embeds the whole table to write it. Only three integer columns
 change: ``episode_index``, ``index`` and ``task_index``.
 
-Here the data step rewrites just those columns at the Arrow level, with every other column
+Reading each source's metadata costs as much again: ``LeRobotDatasetMetadata`` loads the
+episode table through HF ``datasets`` too (an Arrow cache build, then feature inference over
+hundreds of per-episode statistics columns), ~1.5 s per shard. Here that table is read by pandas.
+
+The data step rewrites just those columns at the Arrow level, with every other column
 carried over as stored, and writes each file with LeRobot's own one-row-group-per-episode
 writer. The files are independent once the offsets are known (from each shard's
 ``meta/info.json``), so they are rewritten in parallel: a local process pool or Ray tasks.
@@ -58,18 +62,37 @@ def reindex_file(src: str, dst: str, episode_offset: int, frame_offset: int, tas
     tmp.replace(out)
 
 
+def _shard_metadata(repo_id: str, root: Path):
+    """LeRobot's metadata of one shard, its episode table read by pandas (columns are what the
+    aggregation reads of it)."""
+    import pandas as pd
+    from lerobot.datasets import dataset_metadata as dm
+
+    class ShardMetadata(dm.LeRobotDatasetMetadata):
+        def _load_metadata(self):
+            self.info = dm.load_info(self.root)
+            dm.check_version_compatibility(self.repo_id, self._version, dm.CODEBASE_VERSION)
+            self.tasks = dm.load_tasks(self.root)
+            files = sorted((self.root / "meta" / "episodes").rglob("*.parquet"))
+            self.episodes = pd.concat([pd.read_parquet(f) for f in files], ignore_index=True)
+            self.stats = dm.load_stats(self.root)
+
+    return ShardMetadata(repo_id, root=root)
+
+
 def merge_shards(roots: list[Path], repo_ids: list[str], aggr_repo_id: str, aggr_root: Path,
                  run_all: Callable[[Callable, list[tuple]], None]) -> None:
     """Merge LeRobot datasets ``roots`` (in order) into ``aggr_root``, as ``aggregate_datasets(...,
     concatenate_data=False)`` does: one data file per source file. ``run_all(fn, arg_tuples)``
     calls ``fn(*args)`` for every tuple, in any order and in parallel if it can."""
     import pandas as pd
-    from lerobot.datasets.aggregate import (aggregate_metadata, finalize_aggregation,
-                                            merge_video_feature_info_for_aggregate, validate_all_metadata)
+    from lerobot.datasets.aggregate import (aggregate_metadata, finalize_aggregation, merge_video_feature_info_for_aggregate,
+                                            update_meta_data, validate_all_metadata)
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
-    from lerobot.datasets.utils import DEFAULT_CHUNK_SIZE, DEFAULT_DATA_PATH, update_chunk_file_indices
+    from lerobot.datasets.utils import (DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
+                                        DEFAULT_EPISODES_PATH, update_chunk_file_indices)
 
-    metas = [LeRobotDatasetMetadata(r, root=root) for r, root in zip(repo_ids, roots, strict=True)]
+    metas = [_shard_metadata(r, root) for r, root in zip(repo_ids, roots, strict=True)]
     fps, robot_type, _ = validate_all_metadata(metas)
     features = merge_video_feature_info_for_aggregate(metas)
     if any(f["dtype"] == "video" for f in features.values()):
@@ -99,12 +122,26 @@ def merge_shards(roots: list[Path], repo_ids: list[str], aggr_repo_id: str, aggr
         frames += m.total_frames
     run_all(reindex_file, jobs)
 
-    # metadata: LeRobot's own steps, in aggregate_datasets' order
-    meta_idx = {"chunk": 0, "file": 0}
-    for m, data_idx in zip(metas, plans):
-        meta_idx = aggregate_metadata(m, dst, meta_idx, data_idx, {})
+    # metadata: LeRobot's own steps, in aggregate_datasets' order. aggregate_metadata re-reads and
+    # re-writes the growing episode table once per source (quadratic in shards); when the table
+    # stays within one file, as LeRobot's would, its rows are updated by LeRobot's update_meta_data
+    # and written once instead
+    sources = [[m.root / DEFAULT_EPISODES_PATH.format(chunk_index=int(c), file_index=int(f)) for c, f in
+                sorted({(int(c), int(f)) for c, f in zip(m.episodes["meta/episodes/chunk_index"], m.episodes["meta/episodes/file_index"])})]
+               for m in metas]
+    one_file = sum(p.stat().st_size for ps in sources for p in ps) < 0.9 * DEFAULT_DATA_FILE_SIZE_IN_MB * 2**20
+    meta_idx, tables = {"chunk": 0, "file": 0}, []
+    for m, data_idx, paths in zip(metas, plans, sources):
+        if one_file:
+            tables += [update_meta_data(pd.read_parquet(p), dst, meta_idx, data_idx, {}) for p in paths]
+        else:
+            meta_idx = aggregate_metadata(m, dst, meta_idx, data_idx, {})
         dst.info.total_episodes += m.total_episodes
         dst.info.total_frames += m.total_frames
+    if one_file:
+        path = aggr_root / DEFAULT_EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pd.concat(tables, ignore_index=True).to_parquet(path)
     finalize_aggregation(dst, metas)
     # LeRobot collects the statistics' keys in a set (ordered by the process's string hash seed)
     stats = aggr_root / "meta" / "stats.json"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from typing import Callable
 
@@ -47,12 +48,11 @@ def run_shards(cfg: DatagenConfig, pending: list[int], report: Callable) -> None
 def run_all(cfg: DatagenConfig) -> Callable[[Callable, list[tuple]], None]:
     """A ``run_all(fn, arg_tuples)`` on the configured backend (for the merge's file copies)."""
     def local(fn, jobs):
-        if cfg.workers == 1 or len(jobs) < 4 * cfg.workers:  # a pool's start-up (imports) costs more than a few copies
-            for a in jobs:
-                fn(*a)
-            return
-        with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), initializer=die_with_parent) as pool:
-            pool.starmap(fn, jobs, chunksize=max(1, len(jobs) // (4 * cfg.workers)))
+        # threads: the copies are parquet decoding and encoding, which pyarrow runs without the GIL,
+        # and a thread pool costs nothing to start (a process pool's imports cost seconds)
+        with ThreadPoolExecutor(cfg.workers) as pool:
+            for _ in pool.map(lambda a: fn(*a), jobs):
+                pass
 
     def on_ray(fn, jobs):
         import ray

@@ -122,7 +122,7 @@ def test_ray_eval_gives_the_local_results(cluster, tmp_path):
         res = json.loads((tmp_path / backend / "results.json").read_text())
         for m in res["methods"].values():
             m.pop("seconds")
-        outs[backend] = res
+        outs[backend] = json.dumps(res, sort_keys=True)  # as text: NaN equals NaN
         assert (tmp_path / backend / "videos" / "oracle.mp4").stat().st_size > 0
     assert outs["ray"] == outs["local"]
     assert (tmp_path / "ray" / "episodes.csv").read_text() == (tmp_path / "local" / "episodes.csv").read_text()

@@ -83,9 +83,21 @@ def benchmark(
         int, typer.Option(help="Episodes of the one-worker datagen run (twice as many with 2 workers); 0 skips it.")
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
+    backend: Annotated[str, typer.Option(help="local: the figures above. ray: only the backends' scaling (needs the extra): datagen frames/s of the local pool beside Ray with 1 and 2 workers, and a 10-method eval table in one process beside Ray with 2 workers.")] = "local",
 ) -> None:
     from lvs.bench import bench_env, bench_world
 
+    if backend == "ray":
+        from datagen.bench import bench_datagen_backends
+        from eval.bench import bench_eval_backends
+        from lvs.backend import check_backend
+
+        check_backend("ray", None)
+        res = {"ray_datagen": bench_datagen_backends(episodes=datagen_episodes or 16), "ray_eval": bench_eval_backends()}
+        typer.echo(json.dumps(res, indent=2))
+        if out is not None:
+            out.write_text(json.dumps(res, indent=2) + "\n")
+        return
     res = {"world": bench_world(seconds=seconds), "env": bench_env(seconds=max(seconds, 3.0))}
     if datagen_episodes > 0:
         from datagen.bench import bench_datagen

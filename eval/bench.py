@@ -1,0 +1,55 @@
+"""Eval benchmark of the backends: a 10-method table (the oracle and nine IBVS variants) on the same
+test episodes, in this process and as Ray tasks with 2 workers; the results must be equal."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+METHODS = ["oracle", "ibvs", "ibvs-gt4-constdepth", "ibvs-gt4-noisydepth", "ibvs-gt4-nodepth", "ibvs-gtdense-gtdepth",
+           "ibvs-sift-gtdepth", "ibvs-orb-gtdepth", "ibvs-akaze-gtdepth", "ibvs-sift-noisydepth"]
+
+
+def _results(out: Path) -> str:
+    res = json.loads((out / "results.json").read_text())
+    for m in res["methods"].values():
+        m.pop("seconds")
+    return json.dumps(res, sort_keys=True)  # as text: NaN (a family without episodes) equals NaN
+
+
+def bench_eval_backends(episodes: int = 60, resolution: int = 128, workers: int = 2) -> dict:
+    from datagen.generate import DatagenConfig, run as datagen
+    from eval.runner import EvalConfig, run
+    from lvs.backend import ray_session
+
+    root = Path(tempfile.mkdtemp(prefix="lvs-bench-eval-"))
+    try:
+        test = datagen(DatagenConfig(out=root / "test", split="test", episodes=episodes, seed=0, resolution=resolution,
+                                     workers=workers))
+
+        def timed(name: str, **kw) -> float:
+            t0 = time.perf_counter()
+            run(EvalConfig(dataset=test, out=root / name, methods=list(METHODS), **kw))
+            return time.perf_counter() - t0
+
+        local = timed("local")
+        cold = timed("ray-cold", backend="ray", workers=workers)  # starts (and stops) its own Ray instance
+        with ray_session(None, workers):
+            run(EvalConfig(dataset=test, out=root / "warmup", methods=["oracle"], episodes=2 * workers, backend="ray",
+                           workers=workers))  # the workers' imports
+            warm = timed("ray-warm", backend="ray", workers=workers)
+        same = _results(root / "local") == _results(root / "ray-cold") == _results(root / "ray-warm")
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return {
+        "methods": len(METHODS), "episodes": episodes, "resolution": resolution, "ray_workers": workers,
+        "local_s": round(local, 1),
+        "ray_s_including_start": round(cold, 1),
+        "ray_s_in_running_session": round(warm, 1),
+        "speedup_including_start": round(local / cold, 2),
+        "speedup_in_running_session": round(local / warm, 2),
+        "results_equal": same,
+    }
