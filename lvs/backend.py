@@ -22,6 +22,12 @@ from pathlib import Path
 
 from lvs.errors import UserError
 
+# Under `uv run`, Ray would start every worker through `uv run` too, in a copy of the driver's
+# working directory (uploaded as the job's working_dir), where uv builds a fresh environment: in
+# CI (`uv run pytest` in the project) the workers never came up. lvs workers use the driver's
+# environment as it is; this must be set before Ray is imported.
+os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+
 BACKENDS = ("local", "ray")
 RAY_EXTRA = "uv sync --extra ray (or pip install 'lvs[ray]')"
 CONNECT_TIMEOUT_S = 10.0
