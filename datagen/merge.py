@@ -92,6 +92,8 @@ def merge_shards(roots: list[Path], repo_ids: list[str], aggr_repo_id: str, aggr
     from lerobot.datasets.utils import (DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
                                         DEFAULT_EPISODES_PATH, update_chunk_file_indices)
 
+    # absolute paths: the copies may run as Ray tasks, whose working directory is not the driver's
+    roots, aggr_root = [Path(r).resolve() for r in roots], Path(aggr_root).resolve()
     metas = [_shard_metadata(r, root) for r, root in zip(repo_ids, roots, strict=True)]
     fps, robot_type, _ = validate_all_metadata(metas)
     features = merge_video_feature_info_for_aggregate(metas)
