@@ -1,10 +1,16 @@
 """Eval benchmark of the backends: a 10-method table (the oracle and nine IBVS variants) on the same
-test episodes, in this process and as Ray tasks with 2 workers; the results must be equal."""
+test episodes, in this process and as Ray tasks with 2 workers; the results must be equal.
+
+It also measures the machine's own ceiling for any 2-process backend: the same table run by two
+plain ``lvs eval`` processes at once, without Ray. On a 2-core VM each process then runs ~11%
+slower than alone (shared caches and memory bandwidth), so no scheduler can reach 2x there."""
 
 from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -18,6 +24,22 @@ def _results(out: Path) -> str:
     for m in res["methods"].values():
         m.pop("seconds")
     return json.dumps(res, sort_keys=True)  # as text: NaN (a family without episodes) equals NaN
+
+
+def _episode_seconds(out: Path) -> float:
+    """Seconds the methods' episodes took inside their processes (start-up and plots excluded)."""
+    return sum(m["seconds"] for m in json.loads((out / "results.json").read_text())["methods"].values())
+
+
+def _two_at_once(test: Path, root: Path) -> float:
+    """The slower of two local ``lvs eval`` processes of the whole table run side by side."""
+    args = [a for m in METHODS for a in ("--method", m)]
+    procs = [subprocess.Popen([sys.executable, "-m", "lvs.cli.app", "eval", "--dataset", str(test),
+                               "--out", str(root / f"pair{k}"), *args], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL) for k in range(2)]
+    if any(p.wait() for p in procs):
+        raise RuntimeError("a side-by-side lvs eval failed")
+    return max(_episode_seconds(root / f"pair{k}") for k in range(2))
 
 
 def bench_eval_backends(episodes: int = 60, resolution: int = 128, workers: int = 2) -> dict:
@@ -36,6 +58,7 @@ def bench_eval_backends(episodes: int = 60, resolution: int = 128, workers: int 
             return time.perf_counter() - t0
 
         local = timed("local")
+        ceiling = 2 * _episode_seconds(root / "local") / _two_at_once(test, root)
         cold = timed("ray-cold", backend="ray", workers=workers)  # starts (and stops) its own Ray instance
         with ray_session(None, workers):
             run(EvalConfig(dataset=test, out=root / "warmup", methods=["oracle"], episodes=2 * workers, backend="ray",
@@ -52,4 +75,5 @@ def bench_eval_backends(episodes: int = 60, resolution: int = 128, workers: int 
         "speedup_including_start": round(local / cold, 2),
         "speedup_in_running_session": round(local / warm, 2),
         "results_equal": same,
+        "two_process_ceiling": round(ceiling, 2),  # 2 x (one process alone / each of two side by side)
     }

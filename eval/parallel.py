@@ -11,7 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-CHUNK = 25  # episodes per task: small enough to balance a few methods over many workers
+CHUNK = 25  # episodes per task at most: small enough to balance a few methods over many workers
+CHUNKS_PER_WORKER = 2  # and at least this many tasks per method and worker
 
 _CACHE: dict = {}
 
@@ -47,7 +48,7 @@ def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) ->
 
     from lvs.backend import TASK_RETRIES, Progress, drop_token, gather, ray_session, visibility_token
 
-    size = max(cfg.video, min(CHUNK, math.ceil(n / (2 * cfg.workers))))  # the videos come from the first chunk
+    size = max(cfg.video, min(CHUNK, math.ceil(n / (CHUNKS_PER_WORKER * cfg.workers))))  # the videos come from the first chunk
     chunks = [list(range(a, min(n, a + size))) for a in range(0, n, size)]
     folder = video_dir.parent
     with ray_session(cfg.ray_address, cfg.workers):

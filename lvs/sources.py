@@ -53,11 +53,22 @@ class KeypointMatcher:
             return _NONE
         cur = np.array([kp0[m[0].queryIdx].pt for m in good])
         goal = np.array([kp1[m[0].trainIdx].pt for m in good])
-        _, mask = cv2.findFundamentalMat(cur, goal, cv2.FM_RANSAC, 1.0 * n / 128, 0.99)
-        if mask is None:
-            return _NONE
-        inl = mask.ravel().astype(bool)
-        return cur[inl], goal[inl]
+        keep = epipolar_inliers(cur, goal, 1.0 * n / 128)
+        return cur[keep], goal[keep]
+
+
+def epipolar_inliers(cur: np.ndarray, goal: np.ndarray, threshold_px: float) -> np.ndarray:
+    """Which matches fit one fundamental matrix (RANSAC, 99% confidence), as a bool mask.
+
+    The RANSAC is OpenCV's USAC (``USAC_DEFAULT``), whose sampler is seeded afresh on every call.
+    The legacy ``FM_RANSAC`` is not a function of its input (OpenCV 4.13): the same matches gave
+    other inliers on a later call in the same process, and at times a mask of values beyond 0/1, so
+    an IBVS episode's outcome depended on what its process had run before it."""
+    try:
+        _, mask = cv2.findFundamentalMat(cur, goal, cv2.USAC_DEFAULT, threshold_px, 0.99)
+    except cv2.error:  # USAC asserts when no sample gives a model (degenerate matches): none verified
+        return np.zeros(len(cur), bool)
+    return np.zeros(len(cur), bool) if mask is None else mask.ravel() == 1
 
 
 _DIS = None

@@ -235,6 +235,37 @@ def test_sift_densified_correspondence_agrees_with_ground_truth(textured_scene):
     assert max(errs) < 4.0, errs  # nearest-match offsets: coarser than dense flow, far below a wrong match
 
 
+def test_keypoint_matches_do_not_depend_on_what_the_process_ran_before(textured_scene):
+    """The epipolar check gives the same inliers on every call for the same two images, also where
+    few matches survive the ratio test. OpenCV's legacy FM_RANSAC left its mask unwritten below 15
+    matches (here pair 5, 9 matches: mask values 56, 85, ...), so the inliers there came from
+    whatever the heap held, and an IBVS episode ended differently as the first episode of a Ray
+    worker and deep in a local run. That symptom depended on the heap, so it is checked end to end
+    by the Ray eval test; this test pins the behaviour of the USAC check that replaced it."""
+    from lvs.sim import World
+    from lvs.sources import KeypointMatcher
+
+    world = World(textured_scene, 128)
+    rng = np.random.default_rng(11)
+    verified = 0
+    try:
+        for _ in range(30):
+            start = textured_scene.sample_free_pose(rng, 0.6)
+            goal = start
+            for a in rng.integers(1, 5, 4):  # a goal 4 random steps on: often few matches, where RANSAC varied
+                goal = step_pose(goal, int(a))
+            rgb, _ = world.render(start)
+            grgb, _ = world.render(goal)
+            m = KeypointMatcher("sift")
+            runs = [np.concatenate(m.match(rgb, grgb), 1) for _ in range(4)]
+            verified += len(runs[0]) >= 8
+            assert all(np.array_equal(runs[0], r) for r in runs[1:])
+            assert len(runs[0]) == 0 or len(runs[0]) >= 7  # a model needs 7 points: inliers are all or none
+    finally:
+        world.close()
+    assert verified >= 10
+
+
 def test_eval_help_lists_every_variant():
     from eval.runner import IBVS_VARIANTS
 
