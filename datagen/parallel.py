@@ -15,7 +15,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
 from typing import Callable
 
-from datagen.generate import DatagenConfig, _shard_name, quiet_libraries, write_shard
+from datagen.generate import DatagenConfig, write_shard
+from datagen.output import quiet_libraries, shard_name
 from lvs.proc import die_with_parent
 
 _QUEUE = None
@@ -132,6 +133,6 @@ def _run_ray(cfg: DatagenConfig, pending: list[int], report) -> None:
     finally:
         drop_token(token)
         ray.kill(progress)
-    missing = [k for k in pending if not (cfg.work / _shard_name(k)).exists()]
+    missing = [k for k in pending if not (cfg.work / shard_name(k)).exists()]
     if missing:  # written on a node whose folder is not the driver's
         raise not_shared_error(cfg.out)

@@ -241,7 +241,8 @@ def test_merge_equals_lerobot_aggregate_datasets(tmp_path):
     import pyarrow.parquet as pq
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    from datagen.generate import DatagenConfig, quiet_libraries, write_shard
+    from datagen.generate import DatagenConfig, write_shard
+    from datagen.output import quiet_libraries
     from datagen.merge import merge_shards
 
     cfg = DatagenConfig(out=tmp_path / "ds", split="train", episodes=4, seed=2, resolution=RES, shard_size=2)
