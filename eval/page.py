@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.pageplots import curves_plot, pretrain_plot
 from lvs.errors import UserError
 
 RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
@@ -178,75 +179,6 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
                      str(cfg.get("steps", "?")), f"{val[0]} ({val[1]}{' - chosen on test' if val[1] == 'test' else ''})" if val else "– (none)",
                      f(ev[0] if ev else None), f"{f(best)} ({best[at]})" if best else "–", f(ev[-1] if ev else None)])
     return rows
-
-
-def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> Path | None:
-    """Val success of every finetune run against updates and, where an evaluation scored its
-    ``evals/update-N/`` snapshots, their test success: one line pair per seed."""
-    from train.rundir import read_metrics
-
-    ft = [(p, c) for p, c in runs if c["kind"] == "lvs-finetune" and (p / "metrics.jsonl").exists()]
-    if not ft:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    tests: dict[str, list[tuple[int, float]]] = {}
-    for _, r in evals:
-        for s in r["methods"].values():
-            p = Path(s.get("method", "").split("@")[0])
-            if p.parent.name == "evals" and "@" not in s.get("method", ""):
-                tests.setdefault(str(p.parent.parent.resolve()), []).append((int(p.name.split("-")[-1]), s["success_rate"]))
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    for i, (p, c) in enumerate(ft):
-        ev = [x for x in read_metrics(p) if "eval_success_rate" in x]
-        col = f"C{i % 10}"
-        ax.plot([x["updates"] for x in ev], [100 * x["eval_success_rate"] for x in ev], "o-", color=col, ms=3,
-                label=f"{p.name}: val (chose)")
-        t = sorted(tests.get(str(p.resolve()), []))
-        if t:
-            ax.plot([u for u, _ in t], [100 * v for _, v in t], "s--", color=col, ms=3, label=f"{p.name}: test (scored)")
-    ax.set_ylim(0, 100)
-    return _save(fig, ax, "DQN updates", "success [%]", "lower left", out / "assets" / "finetune-curves.png")
-
-
-def _save(fig, ax, xlabel: str, ylabel: str, legend: str, dst: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc=legend)
-    fig.tight_layout()
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(dst, dpi=90)
-    plt.close(fig)
-    return dst
-
-
-def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
-    """Training-batch and val accuracy of every pretrain run against optimizer steps."""
-    from train.rundir import read_metrics
-
-    pre = [(p, c) for p, c in runs if c["kind"] == "lvs-pretrain" and (p / "metrics.jsonl").exists()]
-    if not pre:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    for i, (p, _) in enumerate(pre):
-        m, col = read_metrics(p), f"C{i % 10}"
-        tr = [x for x in m if "train_batch_accuracy" in x]
-        va = [x for x in m if "val_accuracy" in x]
-        ax.plot([x["step"] for x in tr], [100 * x["train_batch_accuracy"] for x in tr], "-", color=col, alpha=0.35, lw=1)
-        ax.plot([x["step"] for x in va], [100 * x["val_accuracy"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val")
-    return _save(fig, ax, "optimizer steps", "action accuracy [%] (faint: training batches)", "lower right",
-                 out / "assets" / "pretrain-curves.png")
 
 
 def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> list[tuple[str, object]]:
