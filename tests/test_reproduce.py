@@ -30,6 +30,11 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     # two seeds of each trained row are grouped into one row (finetunes of each seed's own pretrain too)
     for label in ("pretrain-lvs", "pretrain-siamese", "finetune-lvs/best"):
         assert any(line.startswith(f"| {label} |") and "| 2 |" in line for line in md.splitlines()), label
+    # the object-goal block: its own page (another test set), the mixed-goal policy grouped over seeds
+    objects = (out / "report-objects" / "README.md").read_text()
+    assert "object reached" in objects and "test-object-64" in objects
+    assert any(line.startswith("| finetune-lvs-mixed/best |") and "| 2 |" in line for line in objects.splitlines())
+    assert "objects-view" in md
     again = _lvs("reproduce", "--scale", "smoke", "--out", out)
     assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone
 

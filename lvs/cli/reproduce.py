@@ -43,6 +43,7 @@ class Scale:
     extra: tuple = ()  # further arguments of every finetune (tiny runs)
     eval_every: int = 1000
     corr_steps: int = 4000  # the correspondence estimator (images only: 0 skips that part)
+    objects: bool = True  # object-crop goals: mixed-goal datasets, the mixed-goal policy, its evaluation
 
 
 SCALES = {
@@ -50,7 +51,7 @@ SCALES = {
     "paper": Scale(train=800, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=800, finetune_steps=6000),
     # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure, no images-only block
     "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
-                     finetune_steps=2000, rewards=(), noise=False, corr_steps=0),
+                     finetune_steps=2000, rewards=(), noise=False, corr_steps=0, objects=False),
     # 3 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
                    seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10, corr_steps=3,
@@ -100,6 +101,33 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                    *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
                                    *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
                                    "--method", f"ibvs-corr:{corr}-gtdepth"]))  # (the same policies on the GT map: table3)
+    objects: list = []  # object-crop goals: a mixed-goal policy per seed, scored beside the view-trained ones
+    if s.objects:
+        from lvs.scenes import default_scene_ids
+
+        for split, n in (("train", s.train), ("val", s.val)):
+            ds[f"{split}-mixed"] = d / f"{split}-mixed-{s.resolution}"
+            steps.append((f"datagen-{split}-mixed", ["datagen", "--out", ds[f"{split}-mixed"], "--split", split, "--goal", "mixed",
+                                                     "--episodes", n, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
+        ds["test-object"] = d / f"test-object-{s.resolution}"
+        textured = [a for sid in default_scene_ids("test") if sid.startswith("textured") for a in ("--scene", sid)]
+        steps.append(("datagen-test-object", ["datagen", "--out", ds["test-object"], "--split", "test", "--goal", "object", *textured,
+                                              "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
+        for seed in s.seeds:
+            steps.append((f"pretrain-lvs-mixed-s{seed}", ["pretrain", "--dataset", ds["train-mixed"], "--val", ds["val-mixed"], "--model",
+                                                          "lvs", "--out", pre("lvs-mixed", seed), "--steps", s.pretrain_steps, "--seed",
+                                                          seed, "--eval-every", max(s.pretrain_steps // 15, 1)]))
+            steps.append((f"finetune-lvs-mixed-s{seed}", ["finetune", "--init", pre("lvs-mixed", seed), "--goal", "mixed", "--out",
+                                                          ft("lvs-mixed", seed), "--val", ds["val-mixed"], "--steps", s.finetune_steps,
+                                                          "--seed", seed, "--eval-every", s.eval_every, "--checkpoint-every",
+                                                          s.eval_every, *s.extra]))
+        mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
+        view = [ft("lvs", k) / "best" for k in s.seeds]
+        est = [f"{p}@corr:{r / 'corr' / 'best'}" for p in view + mixed] + [f"ibvs-corr:{r / 'corr' / 'best'}-gtdepth"] if s.corr_steps else []
+        steps.append(("eval-objects", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects", "--video", 2, "--method", "oracle",
+                                       "--method", "ibvs", *m(view), *m(mixed), *m(est)]))
+        steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
+        objects = [pre("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
@@ -117,7 +145,11 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                                                           for k in s.seeds] + rgb
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
                               *(("rgb",) if s.corr_steps else ()))]
-    steps.append(("report", ["report", "page", *evals, *runs, "--out", out / "report", "--overwrite"]))
+    if s.objects:
+        evals.append(ev / "objects-view")
+    steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
+    if s.objects:  # the object-goal test set is another test set: a page of its own
+        steps.append(("report-objects", ["report", "page", ev / "objects", *objects, "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
 
@@ -137,8 +169,8 @@ def _same_dataset(args: list[str]) -> bool:
         m = json.loads((Path(a["--out"]) / "meta" / "lvs.json").read_text())
     except (OSError, ValueError):
         return False
-    return (m.get("split"), m.get("seed"), len(m.get("episodes", [])), m.get("resolution")) == (
-        a["--split"], int(a["--seed"]), int(a["--episodes"]), int(a["--resolution"]))
+    return (m.get("split"), m.get("seed"), len(m.get("episodes", [])), m.get("resolution"), m.get("goal", "view")) == (
+        a["--split"], int(a["--seed"]), int(a["--episodes"]), int(a["--resolution"]), a.get("--goal", "view"))
 
 
 def reproduce(
