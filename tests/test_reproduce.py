@@ -46,3 +46,24 @@ def test_reproduce_bad_input(tmp_path):
     assert r.returncode == 0 and len(r.stdout.splitlines()) > 20 and not (tmp_path / "x").exists()
     r = _lvs("reproduce", "--out", tmp_path / "x", "--only", "nothing-*")
     assert r.returncode == 2 and "--only" in r.stderr and not (tmp_path / "x").exists()
+
+
+def test_reproduce_steps_are_locked_and_redo_runs_finished_ones_again(tmp_path):
+    import fcntl
+
+    out = tmp_path / "rep"
+    (out / ".steps").mkdir(parents=True)
+    (out / "reproduce-done.json").write_text(json.dumps({"scale": "smoke", "steps": {"datagen-train": {"seconds": 1.0}}}))
+    with open(out / ".steps" / "datagen-val.lock", "w") as held:  # another process is running datagen-val
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        r = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-val")
+    assert r.returncode == 0 and "running in another lvs reproduce process; skipped" in r.stderr, r.stderr[-2000:]
+    done = json.loads((out / "reproduce-done.json").read_text())
+    assert list(done["steps"]) == ["datagen-train"] and not (out / "datasets" / "val-64").exists()
+    listed = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--dry-run").stdout
+    assert listed.startswith("[done] datagen-train:")
+    listed = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--redo", "datagen-*", "--dry-run").stdout
+    assert listed.startswith("datagen-train:")
+    r = _lvs("reproduce", "--scale", "smoke", "--out", out, "--redo", "nothing-*")
+    assert r.returncode == 2 and "--redo" in r.stderr
+    assert json.loads((out / "reproduce-done.json").read_text()) == done  # nothing changed by the refusals

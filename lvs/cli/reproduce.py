@@ -4,8 +4,10 @@ Each step is the command a user would type (``--dry-run`` prints them all). A st
 recorded in ``OUT/reproduce-done.json`` and skipped on the next call; a step that was interrupted
 is run again with the same command, which resumes it (datagen redoes only unfinished shards, the
 training runs continue from their last checkpoint, an evaluation starts over). Rerun the same
-``lvs reproduce`` command to continue where it stopped; ``--only GLOB`` runs some steps (two such
-processes may run side by side on different steps, one per core).
+``lvs reproduce`` command to continue where it stopped; ``--only GLOB`` runs some steps, and
+``--redo GLOB`` runs finished ones again. Several processes may run side by side (one per core):
+each step is locked while it runs (``OUT/.steps/NAME.lock``), a process skips a step another one
+holds, and the done file is read again before every step and updated one step at a time.
 
 What is chosen is chosen on the val split (``--val`` of every training run); the test split is only
 scored, by ``lvs eval``, once per table. Every trained row has ``len(seeds)`` training seeds, which
@@ -14,7 +16,10 @@ scored, by ``lvs eval``, once per table. Every trained row has ``len(seeds)`` tr
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
 import subprocess
 import sys
 import time
@@ -153,13 +158,37 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     return [(name, [str(a) for a in args]) for name, args in steps]
 
 
-def _record(done_file: Path, done: dict) -> None:
-    """Write the finished steps, merged with what another ``lvs reproduce --only`` process recorded."""
-    cur = json.loads(done_file.read_text()) if done_file.exists() else {}
-    done["steps"] = {**cur.get("steps", {}), **done["steps"]}
-    tmp = done_file.with_suffix(".tmp")
+def _read_done(done_file: Path) -> dict:
+    return json.loads(done_file.read_text()) if done_file.exists() else {}
+
+
+def _record(done_file: Path, scale: str, name: str, info: dict | None) -> None:
+    """Record one step as finished (``info``) or not (None), keeping what other ``lvs reproduce``
+    processes recorded meanwhile (the file is read again, and replaced atomically)."""
+    done = _read_done(done_file)
+    done.setdefault("scale", scale)
+    steps = done.setdefault("steps", {})
+    if info is None:
+        steps.pop(name, None)
+    else:
+        steps[name] = info
+    tmp = done_file.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(json.dumps(done, indent=1))
     tmp.replace(done_file)
+
+
+@contextlib.contextmanager
+def _step_lock(out: Path, name: str):
+    """Yield whether this process holds step ``name`` (False: another process is running it)."""
+    folder = out / ".steps"
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / f"{name}.lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            yield False
+            return
+        yield True
 
 
 def _same_dataset(args: list[str]) -> bool:
@@ -179,6 +208,7 @@ def reproduce(
     workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
     only: Annotated[Optional[list[str]], typer.Option(help="Run only the steps whose name matches this glob (repeatable), e.g. 'eval-*'; --dry-run lists the names.")] = None,
+    redo: Annotated[Optional[list[str]], typer.Option(help="Run these finished steps again (a glob, repeatable), e.g. after a code change: an evaluation starts over; a finished training run stays as it is (remove its folder to train it again).")] = None,
 ) -> None:
     """Reproduce the paper's tables: datagen (train / val / test), the pretrains and finetunes with 3 seeds (chosen on val), the eval suites on the test split, and `lvs report page`. Rerun the same command to resume where it stopped."""
     from lvs.errors import UserError
@@ -191,34 +221,44 @@ def reproduce(
         if not steps:
             raise UserError(f"--only {' '.join(only)} matches no step; `lvs reproduce --dry-run` lists them")
     done_file = out / "reproduce-done.json"
-    done = json.loads(done_file.read_text()) if done_file.exists() else {}
+    done = _read_done(done_file)
     if done.get("scale", scale) != scale:
         raise UserError(f"{out} holds a --scale {done['scale']} reproduction; use that scale or another --out")
+    again = [name for name, _ in steps if redo and any(fnmatch(name, pat) for pat in redo)]
+    if redo and not again:
+        raise UserError(f"--redo {' '.join(redo)} matches no step to run; `lvs reproduce --dry-run` lists them")
     if dry_run:
         for name, args in steps:
-            typer.echo(f"{'[done] ' if name in done.get('steps', {}) else ''}{name}: lvs {' '.join(args)}")
+            mark = "[done] " if name in done.get("steps", {}) and name not in again else ""
+            typer.echo(f"{mark}{name}: lvs {' '.join(args)}")
         return
     out.mkdir(parents=True, exist_ok=True)
-    done.setdefault("scale", scale)
-    done.setdefault("steps", {})
+    for name in again:
+        _record(done_file, scale, name, None)
     for i, (name, args) in enumerate(steps, 1):
-        if name in done["steps"]:
+        if name in _read_done(done_file).get("steps", {}):  # read again: another process may have run it
             continue
-        if name.startswith("datagen-") and _same_dataset(args):
-            typer.echo(f"[reproduce {i}/{len(steps)}] {args[2]}: already there (same split, seed and episodes)", err=True)
-            done["steps"][name] = {"seconds": 0.0, "reused": True}
-            _record(done_file, done)
-            continue
-        typer.echo(f"[reproduce {i}/{len(steps)}] lvs {' '.join(args)}", err=True)
-        if name.startswith("eval-"):
-            args = [*args, "--overwrite"]  # an interrupted evaluation starts over
-        t0 = time.perf_counter()
-        rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
-        if rc != 0:
-            typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
-            raise typer.Exit(rc)
-        done["steps"][name] = {"seconds": round(time.perf_counter() - t0, 1)}
-        _record(done_file, done)
+        with _step_lock(out, name) as mine:
+            if not mine:
+                typer.echo(f"[reproduce {i}/{len(steps)}] {name}: running in another lvs reproduce process; skipped", err=True)
+                continue
+            if name in _read_done(done_file).get("steps", {}):  # finished while we waited for the lock
+                continue
+            if name.startswith("datagen-") and _same_dataset(args):
+                typer.echo(f"[reproduce {i}/{len(steps)}] {args[2]}: already there (same split, seed and episodes)", err=True)
+                _record(done_file, scale, name, {"seconds": 0.0, "reused": True})
+                continue
+            typer.echo(f"[reproduce {i}/{len(steps)}] lvs {' '.join(args)}", err=True)
+            if name.startswith("eval-"):
+                args = [*args, "--overwrite"]  # an interrupted evaluation starts over
+            t0 = time.perf_counter()
+            rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
+            if rc != 0:
+                typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
+                raise typer.Exit(rc)
+            _record(done_file, scale, name, {"seconds": round(time.perf_counter() - t0, 1)})
+    done = _read_done(done_file)
+    done.setdefault("steps", {})
     total = sum(v["seconds"] for v in done["steps"].values())
     page = out / "report" / "index.html"
     typer.echo(f"{page if page.exists() else out}  ({len(done['steps'])} steps done, {total / 60:.1f} min of step time)")
