@@ -105,7 +105,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append(("eval-rgb", ["eval", "--dataset", ds["test"], "--out", ev / "rgb", "--video", 2,
                                    *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
                                    *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
-                                   "--method", f"ibvs-corr:{corr}-gtdepth"]))  # (the same policies on the GT map: table3)
+                                   "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
     objects: list = []  # object-crop goals: a mixed-goal policy per seed, scored beside the view-trained ones
     if s.objects:
         from lvs.scenes import default_scene_ids
@@ -128,7 +128,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                                           s.eval_every, *s.extra]))
         mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
         view = [ft("lvs", k) / "best" for k in s.seeds]
-        est = [f"{p}@corr:{r / 'corr' / 'best'}" for p in view + mixed] + [f"ibvs-corr:{r / 'corr' / 'best'}-gtdepth"] if s.corr_steps else []
+        est = [f"{p}@corr:{r / 'corr' / 'best'}" for p in view + mixed] + [f"ibvs-corr:{r / 'corr' / 'best'}-gtdepth@gain0.3"] if s.corr_steps else []
         steps.append(("eval-objects", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects", "--video", 2, "--method", "oracle",
                                        "--method", "ibvs", *m(view), *m(mixed), *m(est)]))
         steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
