@@ -74,7 +74,8 @@ def bench_pretrain(dataset=None, batch: int = 128, reps: int = 3) -> dict:
 
 
 def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last: bool, compile: bool) -> float:
-    """Median ms of one full DQN update (target + double-DQN passes, Huber, clamp, RMSprop)."""
+    """Median ms of one full DQN update of the default finetune (target + double-DQN passes, Huber,
+    clamp, the expert-margin loss, RMSprop)."""
     import torch
 
     from train import dqn
@@ -94,7 +95,10 @@ def _update_ms(resolution: int, batch: int, reps: int, amp: bool, channels_last:
     def arrays():
         c = rng.normal(0, 8, (batch, resolution, resolution, 3)).astype(np.float16)
         c[..., 2] = 1
-        return {"correspondence": c}
+        out = {"correspondence": c}
+        if cfg.oracle_margin > 0:  # the default update includes the expert-margin loss
+            out["oracle_action"] = rng.integers(0, 7, batch).astype(np.int16)
+        return out
 
     b = (arrays(), rng.integers(0, 7, batch), rng.random(batch, dtype=np.float32) * 0.1, rng.random(batch) < 0.1, arrays())
     warm = 3 if compile else 1
