@@ -90,14 +90,20 @@ def method_key(method: str) -> tuple[str, str, int | None]:
 
 def _seedless(run: Path):
     """A run's identity without its seed and with its init run's the same way (a finetune of each
-    seed's own pretrain run is the same up to seeds); its path if it has none."""
-    ident = dict(_read(run / "config.json").get("identity") or {})
+    seed's own pretrain run is the same up to seeds), None values left out; its path if it has none."""
+    ident = _without_none(_read(run / "config.json").get("identity") or {})
     if not ident:
         return str(run)
     ident.pop("seed", None)
     if ident.get("init"):
         ident["init"] = _seedless(Path(ident["init"]))
     return ident
+
+
+def _without_none(d: dict) -> dict:
+    """``d`` without its None values, nested dicts too: a field added later with default None (as
+    ``model.corr``) is absent from older runs' identities and must not split their seeds apart."""
+    return {k: _without_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
 
 
 def group(results: dict) -> list[Group]:

@@ -95,3 +95,24 @@ def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
     before = (out / "index.html").read_text()
     r = _lvs("report", "page", *runs, "--out", out)
     assert r.returncode == 2 and "--overwrite" in r.stderr and (out / "index.html").read_text() == before
+
+
+def test_seeds_group_across_a_field_added_later_with_default_none(tmp_path):
+    """A run made before ``model.corr`` existed (no such key) and one made after (``corr: None``)
+    differ only in seed: the page groups them into one row."""
+    import json
+
+    from eval.page import method_key
+
+    model = {"name": "lvs", "resolution": 128, "num_actions": 7}
+    for seed, extra in ((0, {}), (1, {"corr": None})):
+        d = tmp_path / f"pretrain-lvs-s{seed}"
+        d.mkdir()
+        ident = {"dataset": "/d/train", "model": {**model, **extra}, "seed": seed, "val": "/d/val"}
+        (d / "config.json").write_text(json.dumps({"kind": "lvs-pretrain", "identity": ident}))
+    k0, label0, s0 = method_key(str(tmp_path / "pretrain-lvs-s0"))
+    k1, label1, s1 = method_key(str(tmp_path / "pretrain-lvs-s1"))
+    assert k0 == k1 and label0 == label1 == "pretrain-lvs" and (s0, s1) == (0, 1)
+    (tmp_path / "pretrain-lvs-s1" / "config.json").write_text(json.dumps(
+        {"kind": "lvs-pretrain", "identity": {"dataset": "/d/other", "model": model, "seed": 1, "val": "/d/val"}}))
+    assert method_key(str(tmp_path / "pretrain-lvs-s1"))[0] != k0  # another dataset: another row
