@@ -67,3 +67,31 @@ def test_reproduce_steps_are_locked_and_redo_runs_finished_ones_again(tmp_path):
     r = _lvs("reproduce", "--scale", "smoke", "--out", out, "--redo", "nothing-*")
     assert r.returncode == 2 and "--redo" in r.stderr
     assert json.loads((out / "reproduce-done.json").read_text()) == done  # nothing changed by the refusals
+
+
+def test_reproduce_waits_for_a_step_it_needs_that_another_process_is_running(tmp_path):
+    """Two lanes side by side: the one that needs datagen-train's output waits for it instead of
+    starting the pretrain on a half-written dataset, and stops with one line if that step ends unfinished."""
+    import fcntl
+    import time
+
+    from lvs.cli.reproduce import SCALES, _needs, plan
+
+    needs = _needs(plan(tmp_path, SCALES["paper"], 2))
+    assert needs["pretrain-lvs-s1"] == ["datagen-train", "datagen-val"]
+    assert needs["finetune-progress-pose-s2"] == ["datagen-val", "pretrain-lvs-s2"]
+    assert "pretrain-corr" in needs["eval-rgb"] and "finetune-lvs-s0" in needs["eval-table2"]
+    out = tmp_path / "rep"
+    (out / ".steps").mkdir(parents=True)
+    held = open(out / ".steps" / "datagen-train.lock", "w")  # another process is making the train split
+    fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    lane = subprocess.Popen([sys.executable, "-m", "lvs.cli.app", "reproduce", "--scale", "smoke", "--out", str(out), "--only",
+                             "pretrain-lvs-s0"], stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    first = lane.stderr.readline()
+    assert "pretrain-lvs-s0: waiting for datagen-train" in first, first
+    time.sleep(1.0)
+    assert lane.poll() is None and not (out / "runs").exists()  # still waiting; nothing started
+    held.close()  # that process ends without finishing datagen-train
+    rest = lane.stderr.read()
+    assert lane.wait(timeout=60) == 2 and "datagen-train, which pretrain-lvs-s0 needs, stopped unfinished" in rest, rest
+    assert not (out / "runs").exists() and not (out / "reproduce-done.json").exists()

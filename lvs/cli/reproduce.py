@@ -7,7 +7,8 @@ training runs continue from their last checkpoint, an evaluation starts over). R
 ``lvs reproduce`` command to continue where it stopped; ``--only GLOB`` runs some steps, and
 ``--redo GLOB`` runs finished ones again. Several processes may run side by side (one per core):
 each step is locked while it runs (``OUT/.steps/NAME.lock``), a process skips a step another one
-holds, and the done file is read again before every step and updated one step at a time.
+holds, a step that reads another step's ``--out`` waits while that one runs elsewhere, and the done
+file is read again before every step and updated one step at a time.
 
 What is chosen is chosen on the val split (``--val`` of every training run); the test split is only
 scored, by ``lvs eval``, once per table. Every trained row has ``len(seeds)`` training seeds, which
@@ -20,6 +21,7 @@ import contextlib
 import fcntl
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -202,6 +204,42 @@ def _same_dataset(args: list[str]) -> bool:
         a["--split"], int(a["--seed"]), int(a["--episodes"]), int(a["--resolution"]), a.get("--goal", "view"))
 
 
+POLL_S = 10.0  # how often a process that waits for another one's step looks again
+
+
+def _needs(steps: list[tuple[str, list[str]]]) -> dict[str, list[str]]:
+    """For each step, the earlier steps whose ``--out`` it reads (a path argument, or one inside a method spec)."""
+    outs: list[tuple[str, str]] = []
+    needs = {}
+    for name, args in steps:
+        needs[name] = [n for n, p in outs if any(re.search(re.escape(p) + r"(?![\w-])", a) for a in args)]
+        if "--out" in args:
+            outs.append((name, args[args.index("--out") + 1]))
+    return needs
+
+
+def _held(out: Path, name: str) -> bool:
+    """Whether another process holds step ``name``'s lock right now."""
+    with _step_lock(out, name) as mine:
+        return not mine
+
+
+def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str], tag: str) -> None:
+    if name.startswith("datagen-") and _same_dataset(args):
+        typer.echo(f"{tag} {args[2]}: already there (same split, seed and episodes)", err=True)
+        _record(done_file, scale, name, {"seconds": 0.0, "reused": True})
+        return
+    typer.echo(f"{tag} lvs {' '.join(args)}", err=True)
+    if name.startswith("eval-"):
+        args = [*args, "--overwrite"]  # an interrupted evaluation starts over
+    t0 = time.perf_counter()
+    rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
+    if rc != 0:
+        typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
+        raise typer.Exit(rc)
+    _record(done_file, scale, name, {"seconds": round(time.perf_counter() - t0, 1)})
+
+
 def reproduce(
     out: Annotated[Path, typer.Option(help="Folder for the datasets, runs, evaluations and the report.")] = Path("out/reproduce"),
     scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (3 min).")] = "paper",
@@ -235,28 +273,45 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     for name in again:
         _record(done_file, scale, name, None)
-    for i, (name, args) in enumerate(steps, 1):
-        if name in _read_done(done_file).get("steps", {}):  # read again: another process may have run it
+    needs = _needs(plan(out, SCALES[scale], workers))
+    number = {name: i for i, (name, _) in enumerate(steps, 1)}
+    said: set = set()  # what this process already said about a step (skipped, waiting)
+    awaited: set = set()  # steps of other processes this one waited for
+    while True:
+        done = _read_done(done_file).get("steps", {})  # read again: another process may have run some
+        ran, waiting = False, []
+        for name, args in steps:
+            if name in done:
+                continue
+            tag = f"[reproduce {number[name]}/{len(steps)}]"
+            failed = [d for d in needs[name] if d in awaited and d not in done and not _held(out, d)]
+            if failed:
+                raise UserError(f"step {failed[0]}, which {name} needs, stopped unfinished in another lvs reproduce process; "
+                                f"rerun the same command to run it again")
+            running = [d for d in needs[name] if d not in done and _held(out, d)]
+            if running:  # its input is being made by another process: run what does not wait, then wait
+                waiting.append(name)
+                awaited.update(running)
+                if name not in said:
+                    typer.echo(f"{tag} {name}: waiting for {', '.join(running)} (running in another lvs reproduce process)", err=True)
+                    said.add(name)
+                continue
+            with _step_lock(out, name) as mine:
+                if not mine:
+                    if name not in said:
+                        typer.echo(f"{tag} {name}: running in another lvs reproduce process; skipped", err=True)
+                        said.add(name)
+                    continue
+                if name in _read_done(done_file).get("steps", {}):  # finished while we waited for the lock
+                    continue
+                _run_step(out, done_file, scale, name, args, tag)
+            ran = True
+            break  # start again from the first step: the done file may have changed meanwhile
+        if ran:
             continue
-        with _step_lock(out, name) as mine:
-            if not mine:
-                typer.echo(f"[reproduce {i}/{len(steps)}] {name}: running in another lvs reproduce process; skipped", err=True)
-                continue
-            if name in _read_done(done_file).get("steps", {}):  # finished while we waited for the lock
-                continue
-            if name.startswith("datagen-") and _same_dataset(args):
-                typer.echo(f"[reproduce {i}/{len(steps)}] {args[2]}: already there (same split, seed and episodes)", err=True)
-                _record(done_file, scale, name, {"seconds": 0.0, "reused": True})
-                continue
-            typer.echo(f"[reproduce {i}/{len(steps)}] lvs {' '.join(args)}", err=True)
-            if name.startswith("eval-"):
-                args = [*args, "--overwrite"]  # an interrupted evaluation starts over
-            t0 = time.perf_counter()
-            rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
-            if rc != 0:
-                typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
-                raise typer.Exit(rc)
-            _record(done_file, scale, name, {"seconds": round(time.perf_counter() - t0, 1)})
+        if not waiting:
+            break
+        time.sleep(POLL_S)
     done = _read_done(done_file)
     done.setdefault("steps", {})
     total = sum(v["seconds"] for v in done["steps"].values())
