@@ -86,9 +86,11 @@ def test_reproduce_waits_for_a_step_it_needs_that_another_process_is_running(tmp
     held = open(out / ".steps" / "datagen-train.lock", "w")  # another process is making the train split
     fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
     lane = subprocess.Popen([sys.executable, "-m", "lvs.cli.app", "reproduce", "--scale", "smoke", "--out", str(out), "--only",
-                             "pretrain-lvs-s0"], stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                             "pretrain-lvs-s0", "--only", "finetune-lvs-s0"], stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     first = lane.stderr.readline()
     assert "pretrain-lvs-s0: waiting for datagen-train" in first, first
+    second = lane.stderr.readline()  # its own next step needs the pretrain it has not run yet
+    assert "finetune-lvs-s0: waiting for pretrain-lvs-s0" in second, second
     time.sleep(1.0)
     assert lane.poll() is None and not (out / "runs").exists()  # still waiting; nothing started
     held.close()  # that process ends without finishing datagen-train

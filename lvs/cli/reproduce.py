@@ -284,16 +284,18 @@ def reproduce(
             if name in done:
                 continue
             tag = f"[reproduce {number[name]}/{len(steps)}]"
-            failed = [d for d in needs[name] if d in awaited and d not in done and not _held(out, d)]
+            todo = [d for d in needs[name] if d not in done]
+            failed = [d for d in todo if d in awaited and d not in number and not _held(out, d)]
             if failed:
                 raise UserError(f"step {failed[0]}, which {name} needs, stopped unfinished in another lvs reproduce process; "
                                 f"rerun the same command to run it again")
-            running = [d for d in needs[name] if d not in done and _held(out, d)]
-            if running:  # its input is being made by another process: run what does not wait, then wait
+            elsewhere = [d for d in todo if d not in number and _held(out, d)]  # being made by another process
+            blocked = [d for d in todo if d in number] + elsewhere  # or still to be made here (waiting itself)
+            if blocked:  # run what does not wait, then wait
                 waiting.append(name)
-                awaited.update(running)
+                awaited.update(elsewhere)
                 if name not in said:
-                    typer.echo(f"{tag} {name}: waiting for {', '.join(running)} (running in another lvs reproduce process)", err=True)
+                    typer.echo(f"{tag} {name}: waiting for {', '.join(blocked)}", err=True)
                     said.add(name)
                 continue
             with _step_lock(out, name) as mine:
