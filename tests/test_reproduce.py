@@ -97,3 +97,17 @@ def test_reproduce_waits_for_a_step_it_needs_that_another_process_is_running(tmp
     rest = lane.stderr.read()
     assert lane.wait(timeout=60) == 2 and "datagen-train, which pretrain-lvs-s0 needs, stopped unfinished" in rest, rest
     assert not (out / "runs").exists() and not (out / "reproduce-done.json").exists()
+
+
+def test_reproduce_shares_the_cores_with_the_steps_other_processes_are_running(tmp_path):
+    import fcntl
+
+    from lvs.cli.reproduce import _step_threads
+
+    names = ["datagen-train", "pretrain-lvs-s0", "pretrain-lvs-s1"]
+    cores = os.cpu_count() or 1
+    assert _step_threads(tmp_path, names, "pretrain-lvs-s0") == cores  # alone: every core
+    with open(tmp_path / ".steps" / "pretrain-lvs-s1.lock", "w") as held:  # another lane trains seed 1
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert _step_threads(tmp_path, names, "pretrain-lvs-s0") == max(1, cores // 2)
+        assert _step_threads(tmp_path, names, "pretrain-lvs-s1") == cores  # its own lock does not count

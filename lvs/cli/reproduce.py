@@ -224,16 +224,25 @@ def _held(out: Path, name: str) -> bool:
         return not mine
 
 
-def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str], tag: str) -> None:
+def _step_threads(out: Path, names: list[str], name: str) -> int:
+    """CPU threads for step ``name``: this machine's cores shared with the steps other ``lvs reproduce``
+    processes are running now (two 2-thread torch learners on 2 cores ran 4.6x slower per update
+    than two 1-thread ones: 1,130 against 245 ms)."""
+    others = sum(_held(out, n) for n in names if n != name)
+    return max(1, (os.cpu_count() or 1) // (1 + others))
+
+
+def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str], tag: str, threads: int) -> None:
     if name.startswith("datagen-") and _same_dataset(args):
         typer.echo(f"{tag} {args[2]}: already there (same split, seed and episodes)", err=True)
         _record(done_file, scale, name, {"seconds": 0.0, "reused": True})
         return
-    typer.echo(f"{tag} lvs {' '.join(args)}", err=True)
+    typer.echo(f"{tag} lvs {' '.join(args)}  [{threads} thread(s)]", err=True)
     if name.startswith("eval-"):
         args = [*args, "--overwrite"]  # an interrupted evaluation starts over
     t0 = time.perf_counter()
-    rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args]).returncode
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}  # yours, if you set it
+    rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args], env=env).returncode
     if rc != 0:
         typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
         raise typer.Exit(rc)
@@ -273,7 +282,8 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     for name in again:
         _record(done_file, scale, name, None)
-    needs = _needs(plan(out, SCALES[scale], workers))
+    every = plan(out, SCALES[scale], workers)
+    needs = _needs(every)
     number = {name: i for i, (name, _) in enumerate(steps, 1)}
     said: set = set()  # what this process already said about a step (skipped, waiting)
     awaited: set = set()  # steps of other processes this one waited for
@@ -306,7 +316,7 @@ def reproduce(
                     continue
                 if name in _read_done(done_file).get("steps", {}):  # finished while we waited for the lock
                     continue
-                _run_step(out, done_file, scale, name, args, tag)
+                _run_step(out, done_file, scale, name, args, tag, _step_threads(out, [n for n, _ in every], name))
             ran = True
             break  # start again from the first step: the done file may have changed meanwhile
         if ran:
