@@ -164,6 +164,7 @@ def run(cfg: EvalConfig) -> dict:
 
     from lvs.dataset import dataset_id, load_episodes
     from lvs.env import ServoNavEnv
+    from lvs.proc import use_servo_threads
     from train.policy import PolicyController
 
     eset = load_episodes(cfg.dataset, cfg.episodes)
@@ -186,6 +187,7 @@ def run(cfg: EvalConfig) -> dict:
 
         scored = run_ray(cfg, jobs, len(episodes), tmp_videos)
     else:
+        use_servo_threads()  # what a robot's servo loop runs: batch-1 inference, one step at a time
         env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
         scored = {}
         for (method, name, sigma), ctrl in zip(jobs, controllers):

@@ -12,3 +12,17 @@ def die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
     except Exception:  # pragma: no cover - not Linux
         pass
+
+
+SERVO_THREADS = 1  # torch threads of a closed-loop servo process
+
+
+def use_servo_threads() -> None:
+    """One torch thread for batch-1 closed-loop inference (the estimator and the policy once per
+    step). Under ``OMP_WAIT_POLICY=PASSIVE`` (the ``lvs`` CLI's) waking a second thread for each
+    small op costs more than it saves: estimator + policy took 14.0 ms per step on one thread and
+    31.9 ms on two, on this 2-core CPU (with spinning threads 14.8 and 12.5 ms, but those take the
+    second core from everything else)."""
+    import torch
+
+    torch.set_num_threads(SERVO_THREADS)

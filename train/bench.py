@@ -202,13 +202,16 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's ms at batch 1;
     estimator + policy per servo step; and the finetune collector's env steps/s (2 workers) with
-    the estimator in the env workers beside the GT map, measured in this one run."""
+    the estimator in the env workers beside the GT map, measured in this one run. The batch-1
+    figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
+    servo step is also timed on the process's default threads, for comparison."""
     import tempfile
     from pathlib import Path
 
     import torch
 
     from lvs.corrnet import CorrConfig, Estimator, build
+    from lvs.proc import use_servo_threads
     from lvs.scenes import default_scene_ids
     from train.configs import FinetuneConfig, ModelConfig
     from train.corrtrain import CorrTrainConfig, loss_terms
@@ -243,21 +246,26 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         save_model(net, Path(tmp), {"kind": "lvs-corr"})
         est = Estimator(Path(tmp), resolution)
         k = iter(range(10**9))
-        out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 50), 2)
-        out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
-        out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         policy = build_model(ModelConfig(resolution=resolution)).eval()
         x = torch.zeros(1, 3, resolution, resolution)
-        with torch.inference_mode():
-            out["policy_ms_batch1"] = round(median_ms(lambda: policy(x), 50), 2)
 
         def servo_step():
             m = est.estimate(imgs[next(k) % 128], imgs[128])
             with torch.inference_mode():
                 policy(torch.from_numpy(m).permute(2, 0, 1)[None] / resolution)
 
+        threads = torch.get_num_threads()
+        out[f"servo_step_ms_{threads}_threads"] = round(median_ms(servo_step, 50), 2)  # for comparison, in this run
+        use_servo_threads()  # batch 1 as the servo loop runs it (lvs eval sets the same)
+        out["servo_torch_threads"] = torch.get_num_threads()
+        out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 50), 2)
+        out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
+        with torch.inference_mode():
+            out["policy_ms_batch1"] = round(median_ms(lambda: policy(x), 50), 2)
         out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 50), 2)
         out["servo_hz"] = round(1000.0 / out["servo_step_ms_estimator_plus_policy"], 1)
+        torch.set_num_threads(threads)
+        out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures
         for label, corr in (("gt_map", None), ("estimator", tmp)):
             cfg = FinetuneConfig(out="/nonexistent", model="lvs", resolution=resolution, max_steps=50,
