@@ -49,10 +49,10 @@ class EnvRunner:
         self.cfg, self.seed = model_cfg, seed
         self.source = CorrespondenceSource.for_model(model_cfg)
         self.source.smooth = smooth
-        if self.source.estimate == "corr":  # the estimator runs here, in the env worker, on one thread
-            import torch
+        if self.source.estimate == "corr":  # the estimator runs here, in the env worker, at batch 1
+            from lvs.proc import use_servo_threads
 
-            torch.set_num_threads(1)
+            use_servo_threads()
         # the expert's action at every stored frame (the finetune's --oracle-margin loss)
         self.oracle = Oracle() if oracle_labels else None
 
