@@ -164,6 +164,8 @@ def run(cfg: EvalConfig) -> dict:
 
     from lvs.dataset import dataset_id, load_episodes
     from lvs.env import ServoNavEnv
+    import torch
+
     from lvs.proc import use_servo_threads
     from train.policy import PolicyController
 
@@ -187,17 +189,20 @@ def run(cfg: EvalConfig) -> dict:
 
         scored = run_ray(cfg, jobs, len(episodes), tmp_videos)
     else:
-        use_servo_threads()  # what a robot's servo loop runs: batch-1 inference, one step at a time
+        threads = use_servo_threads()  # what a robot's servo loop runs: batch-1 inference, one step at a time
         env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
         scored = {}
-        for (method, name, sigma), ctrl in zip(jobs, controllers):
-            bar = tqdm(total=len(episodes), desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)
-            t0 = time.perf_counter()
-            recs, rows, video = score_episodes(env, ctrl, name, sigma, episodes, range(len(episodes)), cfg.video,
-                                               tmp_videos, on_episode=lambda *_: bar.update(1))
-            bar.close()
-            scored[name] = (recs, rows, video, time.perf_counter() - t0)
-        env.close()
+        try:
+            for (method, name, sigma), ctrl in zip(jobs, controllers):
+                bar = tqdm(total=len(episodes), desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)
+                t0 = time.perf_counter()
+                recs, rows, video = score_episodes(env, ctrl, name, sigma, episodes, range(len(episodes)), cfg.video,
+                                                   tmp_videos, on_episode=lambda *_: bar.update(1))
+                bar.close()
+                scored[name] = (recs, rows, video, time.perf_counter() - t0)
+        finally:
+            env.close()
+            torch.set_num_threads(threads)  # a caller that trains next (the demo) gets its threads back
     rows, records_by, videos = [], {}, {}
     for (method, name, _), ctrl in zip(jobs, controllers):
         recs, method_rows, video, seconds = scored[name]

@@ -254,9 +254,8 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             with torch.inference_mode():
                 policy(torch.from_numpy(m).permute(2, 0, 1)[None] / resolution)
 
-        threads = torch.get_num_threads()
-        out[f"servo_step_ms_{threads}_threads"] = round(median_ms(servo_step, 50), 2)  # for comparison, in this run
-        use_servo_threads()  # batch 1 as the servo loop runs it (lvs eval sets the same)
+        out[f"servo_step_ms_{torch.get_num_threads()}_threads"] = round(median_ms(servo_step, 50), 2)  # for comparison, in this run
+        threads = use_servo_threads()  # batch 1 as the servo loop runs it (lvs eval sets the same)
         out["servo_torch_threads"] = torch.get_num_threads()
         out["infer_ms_per_pair_batch1"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[(next(k) + 1) % 128]), 50), 2)
         out["infer_ms_per_pair_batch1_goal_cached"] = round(median_ms(lambda: est.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
