@@ -28,3 +28,54 @@ def use_servo_threads() -> int:
     before = torch.get_num_threads()
     torch.set_num_threads(SERVO_THREADS)
     return before
+
+
+CORE_SHARE_ENV = "LVS_CORE_SHARE"  # a folder of lock files, one per running job (lvs reproduce's OUT/.steps)
+
+
+def held_locks(folder) -> set[str]:
+    """The ``*.lock`` files in ``folder`` that some process holds an ``flock`` on now (Linux's
+    ``/proc/locks``, read without touching the locks: probing one by taking it could make another
+    process think that job is running). Empty where ``/proc/locks`` cannot be read."""
+    import os
+    from pathlib import Path
+
+    try:
+        lines = Path("/proc/locks").read_text().splitlines()
+    except OSError:  # pragma: no cover - not Linux
+        return set()
+    held = set()
+    for line in lines:
+        parts = line.split()
+        if len(parts) > 5 and parts[1] == "FLOCK" and parts[0][-1] == ":":  # skip '->' waiters
+            maj, mnr, ino = parts[5].split(":")
+            held.add((int(maj, 16), int(mnr, 16), int(ino)))
+    out = set()
+    for p in Path(folder).glob("*.lock"):
+        try:
+            st = p.stat()
+        except OSError:
+            continue
+        if (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino) in held:
+            out.add(p.stem)
+    return out
+
+
+def share_cores() -> int | None:
+    """Set torch's thread count to this machine's cores divided among the jobs running now (the
+    held locks in ``$LVS_CORE_SHARE``, this one's included) and return it; None (nothing changed)
+    when the variable is unset. Training loops call it now and then, so a job that started alone
+    with every core gives one back when a second starts beside it, and takes it again when that
+    one ends: two 2-thread DQN learners on 2 cores ran 4.6x slower per update than two 1-thread
+    ones (1,130 against 245 ms)."""
+    import os
+
+    folder = os.environ.get(CORE_SHARE_ENV)
+    if not folder:
+        return None
+    import torch
+
+    n = max(1, (os.cpu_count() or 1) // max(1, len(held_locks(folder))))
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n

@@ -107,7 +107,43 @@ def test_reproduce_shares_the_cores_with_the_steps_other_processes_are_running(t
     names = ["datagen-train", "pretrain-lvs-s0", "pretrain-lvs-s1"]
     cores = os.cpu_count() or 1
     assert _step_threads(tmp_path, names, "pretrain-lvs-s0") == cores  # alone: every core
+    (tmp_path / ".steps").mkdir()
     with open(tmp_path / ".steps" / "pretrain-lvs-s1.lock", "w") as held:  # another lane trains seed 1
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         assert _step_threads(tmp_path, names, "pretrain-lvs-s0") == max(1, cores // 2)
         assert _step_threads(tmp_path, names, "pretrain-lvs-s1") == cores  # its own lock does not count
+
+
+def test_a_training_step_follows_the_steps_that_start_and_end_beside_it(tiny_datasets, tmp_path, monkeypatch):
+    """A step that started alone with every core gives one back when a second starts beside it
+    (``lvs.proc.share_cores``, called by the training loops), read from the held locks without
+    taking them."""
+    import fcntl
+
+    import torch
+
+    from lvs.proc import CORE_SHARE_ENV, held_locks, share_cores
+    from train.pretrain import PretrainConfig, run
+
+    cores, before = os.cpu_count() or 1, torch.get_num_threads()
+    steps = tmp_path / ".steps"
+    steps.mkdir()
+    monkeypatch.setenv(CORE_SHARE_ENV, str(steps))
+    mine = open(steps / "pretrain-lvs-s0.lock", "w")
+    fcntl.flock(mine, fcntl.LOCK_EX | fcntl.LOCK_NB)  # lvs reproduce holds the step it runs
+    (steps / "pretrain-lvs-s1.lock").touch()  # a step nobody runs
+    try:
+        assert held_locks(steps) == {"pretrain-lvs-s0"}
+        assert share_cores() == cores and torch.get_num_threads() == cores  # alone
+        with open(steps / "pretrain-lvs-s1.lock", "w") as other:  # another lane starts seed 1
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            assert held_locks(steps) == {"pretrain-lvs-s0", "pretrain-lvs-s1"}
+            train, _ = tiny_datasets
+            run(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "run", steps=10, batch_size=8))
+            assert torch.get_num_threads() == max(1, cores // 2)  # the loop gave the core back
+        assert share_cores() == cores  # the other step ended: every core again
+    finally:
+        mine.close()
+        torch.set_num_threads(before)
+    monkeypatch.delenv(CORE_SHARE_ENV)
+    assert share_cores() is None  # outside lvs reproduce nothing changes

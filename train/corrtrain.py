@@ -24,6 +24,7 @@ import numpy as np
 
 from lvs.corrnet import CORR_KIND, CorrConfig
 from lvs.errors import Diverged, UserError
+from lvs.proc import share_cores
 
 
 @dataclass
@@ -211,6 +212,7 @@ def run(cfg: CorrTrainConfig) -> Path:
                 row = {k: float(v.detach()) for k, v in terms.items()}
                 log({"step": step, **row, "lr": lr_at(cfg, step - 1)})
                 bar.set_postfix(epe=f"{row['epe']:.2f}", bce=f"{row['bce']:.3f}")
+                share_cores()  # under lvs reproduce: follow the steps running beside this one
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(net, val, vframes, cfg.device)
                 log({"step": step, **{f"val_{k}": v for k, v in ev.items() if k != "pairs"}})

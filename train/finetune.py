@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from lvs.errors import Diverged
+from lvs.proc import share_cores
 from train.configs import FINETUNE_KIND, FinetuneConfig  # noqa: F401  (FinetuneConfig re-exported)
 
 RUN_KIND = FINETUNE_KIND
@@ -187,6 +188,7 @@ def run(cfg: FinetuneConfig) -> Path:
                      "buffer_transitions": buf.transitions()})
                 t_log, u_log, e_log, w_log, t_upd = now, u, state["env_steps"], collector.wait_s, 0.0
                 bar.set_postfix(loss=f"{loss:.4f}", q=f"{q_mean:.3f}", eps=f"{eps:.2f}")
+                share_cores()  # under lvs reproduce: follow the steps running beside this one
             if val is not None and (u % cfg.eval_every == 0 or u == cfg.steps):
                 r = run_eval()
                 bar.set_postfix(val=f"{r['success_rate']:.1%}")

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lvs.errors import Diverged
+from lvs.proc import share_cores
 from train.configs import PRETRAIN_KIND, PretrainConfig  # noqa: F401  (PretrainConfig re-exported)
 
 RUN_KIND = PRETRAIN_KIND
@@ -122,6 +123,7 @@ def run(cfg: PretrainConfig) -> Path:
                 acc = float((logits.argmax(1) == y).float().mean())
                 log({"step": step, "loss": loss.item(), "train_batch_accuracy": acc, "samples_per_s": sps, "lr": lr_at(cfg, step - 1)})
                 bar.set_postfix(loss=f"{loss.item():.3f}", acc=f"{acc:.2f}")
+                share_cores()  # under lvs reproduce: follow the steps running beside this one
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(model, val, mcfg, vframes, cfg.device)
                 log({"step": step, "val_accuracy": ev["accuracy"], "val_loss": ev["loss"],

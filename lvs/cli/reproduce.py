@@ -32,6 +32,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from lvs.proc import CORE_SHARE_ENV, held_locks
+
 
 @dataclass(frozen=True)
 class Scale:
@@ -219,16 +221,16 @@ def _needs(steps: list[tuple[str, list[str]]]) -> dict[str, list[str]]:
 
 
 def _held(out: Path, name: str) -> bool:
-    """Whether another process holds step ``name``'s lock right now."""
-    with _step_lock(out, name) as mine:
-        return not mine
+    """Whether a process (another one, for a step this one is not running) holds step ``name``'s lock now."""
+    return name in held_locks(out / ".steps")
 
 
 def _step_threads(out: Path, names: list[str], name: str) -> int:
-    """CPU threads for step ``name``: this machine's cores shared with the steps other ``lvs reproduce``
-    processes are running now (two 2-thread torch learners on 2 cores ran 4.6x slower per update
-    than two 1-thread ones: 1,130 against 245 ms)."""
-    others = sum(_held(out, n) for n in names if n != name)
+    """CPU threads for step ``name`` as it starts: this machine's cores shared with the steps other
+    ``lvs reproduce`` processes are running now (two 2-thread torch learners on 2 cores ran 4.6x
+    slower per update than two 1-thread ones: 1,130 against 245 ms). The training loops then
+    follow the count as steps start and end beside them (``lvs.proc.share_cores``)."""
+    others = len(held_locks(out / ".steps") & (set(names) - {name}))
     return max(1, (os.cpu_count() or 1) // (1 + others))
 
 
@@ -241,7 +243,9 @@ def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str]
     if name.startswith("eval-"):
         args = [*args, "--overwrite"]  # an interrupted evaluation starts over
     t0 = time.perf_counter()
-    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", str(threads))}  # yours, if you set it
+    env = dict(os.environ)
+    if "OMP_NUM_THREADS" not in env:  # yours, if you set it; else a share that follows the running steps
+        env.update({"OMP_NUM_THREADS": str(threads), CORE_SHARE_ENV: str(out / ".steps")})
     rc = subprocess.run([sys.executable, "-m", "lvs.cli.app", *args], env=env).returncode
     if rc != 0:
         typer.echo(f"lvs: reproduce step {name} failed (exit {rc}); fix what it said, then rerun the same command", err=True)
