@@ -140,9 +140,9 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
-    table2 = [ft(t, k) / "best" for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards)) for k in s.seeds]
-    steps.append(("eval-table2", ["eval", "--dataset", ds["test"], "--out", ev / "table2", "--suite", "table2", *m(table2),
-                                  *m(ft("lvs", k) for k in s.seeds)]))
+    table2 = [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards)) for k in s.seeds]
+    steps.append(("eval-table2", ["eval", "--dataset", ds["test"], "--out", ev / "table2", "--suite", "table2",
+                                  *m(r / "best" for r in table2), *m(table2)]))  # val-chosen, then each run's last checkpoint
     steps.append(("eval-table3", ["eval", "--dataset", ds["test"], "--out", ev / "table3", "--suite", "table3", *m(best),
                                   "--video", 2]))
     if s.noise:
