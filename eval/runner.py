@@ -160,12 +160,11 @@ def run(cfg: EvalConfig) -> dict:
         from eval.corrsuite import run as run_corr
 
         return run_corr(cfg)
+    import torch
     from tqdm import tqdm
 
     from lvs.dataset import dataset_id, load_episodes
     from lvs.env import ServoNavEnv
-    import torch
-
     from lvs.proc import use_servo_threads
     from train.policy import PolicyController
 

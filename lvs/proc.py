@@ -61,6 +61,13 @@ def held_locks(folder) -> set[str]:
     return out
 
 
+def cores_per_job(jobs: int) -> int:
+    """This machine's cores divided among ``jobs`` running jobs (at least one each)."""
+    import os
+
+    return max(1, (os.cpu_count() or 1) // max(1, jobs))
+
+
 def share_cores() -> int | None:
     """Set torch's thread count to this machine's cores divided among the jobs running now (the
     held locks in ``$LVS_CORE_SHARE``, this one's included) and return it; None (nothing changed)
@@ -75,7 +82,7 @@ def share_cores() -> int | None:
         return None
     import torch
 
-    n = max(1, (os.cpu_count() or 1) // max(1, len(held_locks(folder))))
+    n = cores_per_job(len(held_locks(folder)))
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
     return n

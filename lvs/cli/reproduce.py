@@ -32,7 +32,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from lvs.proc import CORE_SHARE_ENV, held_locks
+from lvs.proc import CORE_SHARE_ENV, cores_per_job, held_locks
 
 
 @dataclass(frozen=True)
@@ -220,18 +220,12 @@ def _needs(steps: list[tuple[str, list[str]]]) -> dict[str, list[str]]:
     return needs
 
 
-def _held(out: Path, name: str) -> bool:
-    """Whether a process (another one, for a step this one is not running) holds step ``name``'s lock now."""
-    return name in held_locks(out / ".steps")
-
-
 def _step_threads(out: Path, names: list[str], name: str) -> int:
     """CPU threads for step ``name`` as it starts: this machine's cores shared with the steps other
     ``lvs reproduce`` processes are running now (two 2-thread torch learners on 2 cores ran 4.6x
     slower per update than two 1-thread ones: 1,130 against 245 ms). The training loops then
     follow the count as steps start and end beside them (``lvs.proc.share_cores``)."""
-    others = len(held_locks(out / ".steps") & (set(names) - {name}))
-    return max(1, (os.cpu_count() or 1) // (1 + others))
+    return cores_per_job(1 + len(held_locks(out / ".steps") & (set(names) - {name})))
 
 
 def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str], tag: str, threads: int) -> None:
@@ -299,11 +293,12 @@ def reproduce(
                 continue
             tag = f"[reproduce {number[name]}/{len(steps)}]"
             todo = [d for d in needs[name] if d not in done]
-            failed = [d for d in todo if d in awaited and d not in number and not _held(out, d)]
+            held = held_locks(out / ".steps") if todo else set()  # the steps other processes are running now
+            failed = [d for d in todo if d in awaited and d not in number and d not in held]
             if failed:
                 raise UserError(f"step {failed[0]}, which {name} needs, stopped unfinished in another lvs reproduce process; "
                                 f"rerun the same command to run it again")
-            elsewhere = [d for d in todo if d not in number and _held(out, d)]  # being made by another process
+            elsewhere = [d for d in todo if d not in number and d in held]  # being made by another process
             blocked = [d for d in todo if d in number] + elsewhere  # or still to be made here (waiting itself)
             if blocked:  # run what does not wait, then wait
                 waiting.append(name)
