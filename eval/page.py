@@ -178,6 +178,8 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
         m = read_metrics(p) if (p / "metrics.jsonl").exists() else []
         key = "eval_success_rate" if cfg["kind"] == "lvs-finetune" else "val_accuracy"
         at = "updates" if cfg["kind"] == "lvs-finetune" else "step"
+        if any("eval_task_success_rate" in x for x in m):  # crop goals in --val: what chose best/
+            key = "eval_task_success_rate"
         ev = [x for x in m if key in x]
         best = max(ev, key=lambda x: x[key]) if ev else None
         f = lambda x: _pct(x[key]) if x else "–"

@@ -92,7 +92,7 @@ def finetune_report(runs: list[Path]) -> str:
             lines.append(f"| {r.name} | – | no evaluations (run without --val) | | | | | |")
             continue
         a, z = ev[0], ev[-1]
-        best = max(ev, key=lambda x: x["eval_success_rate"])
+        best = max(ev, key=lambda x: x.get("eval_task_success_rate", x["eval_success_rate"]))  # what chose best/
         f = lambda x: f"{_pct(x['eval_success_rate'])} ({_pct(x['eval_success_rate_short'])} / {_pct(x['eval_success_rate_long'])})"
         med = ms[len(ms) // 2] if ms else float("nan")
         curve = " → ".join(f"{100 * x['eval_success_rate']:.0f}" for x in ev)

@@ -78,10 +78,13 @@ def summarize(records) -> dict:
         ofams: dict[str, list] = {}
         for r in objs:
             ofams.setdefault(parse_scene_id(r.episode.scene)[0], []).append(r)
+        task = sum(r.object_success if r.object_success is not None else r.success for r in records)
         extra = {"object_episodes": len(objs), "object_success_rate": k / len(objs), "object_success_rate_ci95": list(wilson(k, len(objs))),
                  "object_success_rate_by_family": {f: {"rate": sum(r.object_success for r in v) / len(v),
                                                        "ci95": list(wilson(sum(r.object_success for r in v), len(v))), "n": len(v)}
-                                                   for f, v in sorted(ofams.items())}}
+                                                   for f, v in sorted(ofams.items())},
+                 # each goal's own success: the object reached for a crop goal, the pose for a view goal
+                 "task_success_rate": task / len(records)}
     return {
         "success_rate": overall["rate"],
         "success_rate_ci95": overall["ci95"],

@@ -126,7 +126,7 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((ev / "results.json").read_text())["methods"]
     assert res["oracle"]["object_episodes"] == 2 and res["oracle"]["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
-    assert res["ibvs@box0.3"]["object_episodes"] == 2
+    assert res["ibvs@box0.3"]["object_episodes"] == 2 and res["oracle"]["task_success_rate"] == 1.0
     r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
     assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "object reached" in (ev / "results.md").read_text()
@@ -167,3 +167,19 @@ def test_mixed_goals_are_about_half_crops_where_there_is_furniture():
     n = sum("goal_object" in env.sample_episode(np.random.default_rng(i)).extra for i in range(40))
     env.close()
     assert 12 <= n <= 28  # drawn once per episode: failed object tries do not turn into view goals
+
+
+def test_task_success_is_each_goals_own_success():
+    """What chooses a --goal mixed finetune's best/: the object reached for a crop goal, the pose for a view goal."""
+    from lvs.metrics import summarize
+    from lvs.rollout import EpisodeRecord
+
+    env = ServoNavEnv(scenes=[SCENE], resolution=64, goal="mixed")
+    ep = env.sample_episode(np.random.default_rng(0))
+    env.close()
+    recs = [EpisodeRecord(ep, success=True), EpisodeRecord(ep, success=False),  # view goals: the pose
+            EpisodeRecord(ep, success=False, object_success=True), EpisodeRecord(ep, success=True, object_success=False)]
+    s = summarize(recs)
+    assert s["task_success_rate"] == 0.5 and s["object_success_rate"] == 0.5 and s["success_rate"] == 0.5
+    assert summarize(recs[2:3])["task_success_rate"] == 1.0 and summarize(recs[2:3])["success_rate"] == 0.0
+    assert "task_success_rate" not in summarize(recs[:2])  # view goals only: success_rate chooses

@@ -47,6 +47,9 @@ def plot_learning_curve(run: Path) -> Path | None:
         ax.plot(u, [r["eval_success_rate_short"] for r in ev], "^--", ms=4, lw=1, label="--val short")
         ax.plot(u, [r["eval_success_rate_long"] for r in ev], "v--", ms=4, lw=1, label="--val long")
         ax.plot(u, [r["eval_spl"] for r in ev], "s:", ms=4, lw=1, label="--val SPL")
+        if "eval_task_success_rate" in ev[0]:  # crop goals in --val: what chooses best/
+            ax.plot(u, [r["eval_task_success_rate"] for r in ev], "D-", ms=4, label="--val task success (object reached / pose)")
+            ax.plot(u, [r["eval_object_success_rate"] for r in ev], "d--", ms=4, lw=1, label="--val object reached")
     ax.set_xlabel("DQN updates")
     ax.set_ylabel("rate")
     ax.set_ylim(0, 1.02)

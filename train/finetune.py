@@ -111,17 +111,20 @@ def run(cfg: FinetuneConfig) -> Path:
         s = summarize(run_episodes(eval_env, policy, val.episodes))
         set_train_mode()
         r = {k: s[k] for k in ("success_rate", "success_rate_short", "success_rate_long", "spl", "collision_rate", "steps")}
+        if "task_success_rate" in s:  # crop goals in --val (--goal mixed): each goal's own success chooses
+            r.update({k: s[k] for k in ("task_success_rate", "object_success_rate")})
         log({"updates": state["updates"], "env_steps": state["env_steps"], **{f"eval_{k}": v for k, v in r.items()}})
         return r
 
     def keep_evaluated(r: dict, u: int) -> None:
         """Every evaluated policy under ``evals/update-N/`` (for test curves by ``lvs eval``); the
         best on --val so far (the starting policy included) as ``best/``."""
-        meta = {**full_cfg, "evaluated_updates": u, "val_success": r["success_rate"]}
+        score = r.get("task_success_rate", r["success_rate"])
+        meta = {**full_cfg, "evaluated_updates": u, "val_success": score}
         save_model(net, run_dir / "evals" / f"update-{u:07d}", meta)
-        if r["success_rate"] > state["best_success"]:
-            state["best_success"] = r["success_rate"]
-            save_model(net, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": r["success_rate"]})
+        if score > state["best_success"]:
+            state["best_success"] = score
+            save_model(net, run_dir / "best", {**full_cfg, "best_updates": u, "best_success": score})
 
     if val is not None and ck is None:
         r0 = run_eval()  # the starting policy (pretrained or random), before any update

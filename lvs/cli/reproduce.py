@@ -110,33 +110,32 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                    *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
                                    *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
                                    "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
-    objects: list = []  # object-crop goals: a mixed-goal policy per seed, scored beside the view-trained ones
+    objects: list = []  # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     if s.objects:
         from lvs.scenes import default_scene_ids
 
-        for split, n in (("train", s.train), ("val", s.val)):
-            ds[f"{split}-mixed"] = d / f"{split}-mixed-{s.resolution}"
-            steps.append((f"datagen-{split}-mixed", ["datagen", "--out", ds[f"{split}-mixed"], "--split", split, "--goal", "mixed",
-                                                     "--episodes", n, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
+        ds["val-mixed"] = d / f"val-mixed-{s.resolution}"
+        steps.append(("datagen-val-mixed", ["datagen", "--out", ds["val-mixed"], "--split", "val", "--goal", "mixed",  # twice the view val: about 1 in 5 is a crop
+                                            "--episodes", 2 * s.val, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
         ds["test-object"] = d / f"test-object-{s.resolution}"
         textured = [a for sid in default_scene_ids("test") if sid.startswith("textured") for a in ("--scene", sid)]
         steps.append(("datagen-test-object", ["datagen", "--out", ds["test-object"], "--split", "test", "--goal", "object", *textured,
                                               "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
-        for seed in s.seeds:
-            steps.append((f"pretrain-lvs-mixed-s{seed}", ["pretrain", "--dataset", ds["train-mixed"], "--val", ds["val-mixed"], "--model",
-                                                          "lvs", "--out", pre("lvs-mixed", seed), "--steps", s.pretrain_steps, "--seed",
-                                                          seed, "--eval-every", max(s.pretrain_steps // 15, 1)]))
-            steps.append((f"finetune-lvs-mixed-s{seed}", ["finetune", "--init", pre("lvs-mixed", seed), "--goal", "mixed", "--out",
+        for seed in s.seeds:  # the view policy's own pretrain, finetuned on mixed goals: only the goals differ
+            steps.append((f"finetune-lvs-mixed-s{seed}", ["finetune", "--init", pre("lvs", seed), "--goal", "mixed", "--out",
                                                           ft("lvs-mixed", seed), "--val", ds["val-mixed"], "--steps", s.finetune_steps,
                                                           "--seed", seed, "--eval-every", s.eval_every, "--checkpoint-every",
                                                           s.eval_every, *s.extra]))
         mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
         view = [ft("lvs", k) / "best" for k in s.seeds]
-        est = [f"{p}@corr:{r / 'corr' / 'best'}" for p in view + mixed] + [f"ibvs-corr:{r / 'corr' / 'best'}-gtdepth@gain0.3"] if s.corr_steps else []
         steps.append(("eval-objects", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects", "--video", 2, "--method", "oracle",
-                                       "--method", "ibvs", *m(view), *m(mixed), *m(est)]))
+                                       "--method", "ibvs", *m(view), *m(mixed)]))
+        if s.corr_steps:  # the same on the estimator's maps (images only)
+            c = r / "corr" / "best"
+            steps.append(("eval-objects-rgb", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-rgb",
+                                               *m(f"{p}@corr:{c}" for p in view + mixed), "--method", f"ibvs-corr:{c}-gtdepth@gain0.3"]))
         steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
-        objects = [pre("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed", k) for k in s.seeds]
+        objects = [ft("lvs-mixed", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
@@ -158,7 +157,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         evals.append(ev / "objects-view")
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
-        steps.append(("report-objects", ["report", "page", ev / "objects", *objects, "--out", out / "report-objects", "--overwrite"]))
+        steps.append(("report-objects", ["report", "page", ev / "objects", *((ev / "objects-rgb",) if s.corr_steps else ()), *objects,
+                                         "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
 
