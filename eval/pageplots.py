@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 
@@ -26,14 +27,20 @@ def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], o
             if p.parent.name == "evals" and "@" not in s.get("method", ""):
                 tests.setdefault(str(p.parent.parent.resolve()), []).append((int(p.name.split("-")[-1]), s["success_rate"]))
     fig, ax = plt.subplots(figsize=(7.5, 4))
-    for i, (p, c) in enumerate(ft):
+    groups: list[str] = []  # runs that differ only in seed share a colour (and one legend entry)
+    for p, c in ft:
+        g = re.sub(r"-s\d+$", "", p.name)
+        first = g not in groups
+        if first:
+            groups.append(g)
+        col = f"C{groups.index(g) % 10}"
         ev = [x for x in read_metrics(p) if "eval_success_rate" in x]
-        col = f"C{i % 10}"
-        ax.plot([x["updates"] for x in ev], [100 * x["eval_success_rate"] for x in ev], "o-", color=col, ms=3,
-                label=f"{p.name}: val (chose)")
+        ax.plot([x["updates"] for x in ev], [100 * x["eval_success_rate"] for x in ev], "o-", color=col, ms=3, lw=1,
+                label=f"{g}: val (chose)" if first else None)
         t = sorted(tests.get(str(p.resolve()), []))
         if t:
-            ax.plot([u for u, _ in t], [100 * v for _, v in t], "s--", color=col, ms=3, label=f"{p.name}: test (scored)")
+            ax.plot([u for u, _ in t], [100 * v for _, v in t], "s--", color=col, ms=3, lw=1,
+                    label=f"{g}: test (scored)" if first else None)
     ax.set_ylim(0, 100)
     return _save(fig, ax, "DQN updates", "success [%]", "lower left", out / "assets" / "finetune-curves.png")
 
