@@ -31,7 +31,7 @@ from lvs.errors import UserError
 RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
                 "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage",
-                "corr": "Correspondence from RGB alone (against the GT map)"}
+                "detector": "Object goals from an imperfect detector", "corr": "Correspondence from RGB alone (against the GT map)"}
 
 
 @dataclass

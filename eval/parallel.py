@@ -17,7 +17,7 @@ CHUNKS_PER_WORKER = 2  # and at least this many tasks per method and worker
 _CACHE: dict = {}
 
 
-def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, sigma: float, seed: int,
+def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, det: tuple[float, float], seed: int,
                 indices: list[int], n_video: int, video_dir: str, progress, token: str):
     from eval.runner import make_controller, score_episodes
     from lvs.backend import enter_task
@@ -36,13 +36,13 @@ def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, si
     eset, env = _CACHE["eset"], _CACHE["env"]
     ctrl = _CACHE["ctrls"].get((method, seed)) or make_controller(method, eset.resolution, seed)
     _CACHE["ctrls"][(method, seed)] = ctrl
-    recs, rows, video = score_episodes(env, ctrl, name, sigma, eset.episodes, indices, n_video, Path(video_dir),
+    recs, rows, video = score_episodes(env, ctrl, name, det, eset.episodes, indices, n_video, Path(video_dir),
                                        on_episode=lambda *item: progress.add.remote(item))
     return recs, rows, video, time.perf_counter() - t0
 
 
 def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) -> dict:
-    """``jobs``: (method, name, detector noise). Returns name -> (records, rows, video, seconds)."""
+    """``jobs``: (method, name, detector noise (box, part)). Returns name -> (records, rows, video, seconds)."""
     import ray
     from tqdm import tqdm
 
@@ -64,8 +64,8 @@ def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) ->
                 seen.add((name, i))
                 bar.update(1)
 
-        refs = [task.remote(str(cfg.dataset), cfg.episodes, method, name, sigma, cfg.seed, idx, cfg.video,
-                            str(video_dir), progress, token) for method, name, sigma in jobs for idx in chunks]
+        refs = [task.remote(str(cfg.dataset), cfg.episodes, method, name, det, cfg.seed, idx, cfg.video,
+                            str(video_dir), progress, token) for method, name, det in jobs for idx in chunks]
         try:
             out = gather(refs, progress, report, folder)
         finally:

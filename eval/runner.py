@@ -78,16 +78,24 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
-def box_noise_of(method: str) -> tuple[str, float]:
-    """``METHOD@boxS`` -> (METHOD, S): on object goals, the crop comes from a detector with noise S
-    (sigma of its shift and log-scale, as a fraction of its size; ``lvs.objects.jitter_box``)."""
-    keep, sigma = [], 0.0
+def detector_of(method: str) -> tuple[str, tuple[float, float]]:
+    """``METHOD@boxS@partP`` -> (METHOD, (S, P)): on object goals, the crop comes from an imperfect
+    detector: shifted and rescaled with sigma S of its size (``lvs.objects.jitter_box``), and with
+    the share P of it cut off one side (``lvs.objects.truncate_box``)."""
+    keep, det = [], {"box": 0.0, "part": 0.0}
     for i, part in enumerate(method.split("@")):
-        if i and re.fullmatch(r"box(\d+\.?\d*|\.\d+)", part):
-            sigma = float(part[3:])
+        m = re.fullmatch(r"(box|part)(\d+\.?\d*|\.\d+)", part) if i else None
+        if m:
+            det[m.group(1)] = float(m.group(2))
         else:
             keep.append(part)
-    return "@".join(keep), sigma
+    if not det["part"] < 1:
+        raise UserError(f"{method}: @partP cuts the share P of the crop off one side; use 0 <= P < 1")
+    return "@".join(keep), (det["box"], det["part"])
+
+
+def detector_suffix(det: tuple[float, float]) -> str:
+    return (f"@box{det[0]:g}" if det[0] else "") + (f"@part{det[1]:g}" if det[1] else "")
 
 
 def make_controller(method: str, resolution: int, seed: int = 0):
@@ -170,18 +178,20 @@ def run(cfg: EvalConfig) -> dict:
 
     eset = load_episodes(cfg.dataset, cfg.episodes)
     res, episodes = eset.resolution, eset.episodes
+    if cfg.suite == "detector" and not any(e.extra.get("goal_object") is not None for e in episodes):
+        raise UserError(f"--suite detector perturbs object crops, and {cfg.dataset} has none; give a `lvs datagen --goal object` dataset")
     if eset.split != "test":
         print(f"lvs: warning: {cfg.dataset} is a {eset.split} split, not the test split: its scores are not the held-out benchmark", file=sys.stderr)
-    noise = [box_noise_of(m) for m in cfg.methods]
+    noise = [detector_of(m) for m in cfg.methods]
     controllers = [make_controller(m, res, cfg.seed) for m, _ in noise]  # validate all before any work
     names = []
-    for m, c, (_, sigma) in zip(cfg.methods, controllers, noise):
-        n = m if (m.startswith("oracle") or m.startswith("ibvs")) else c.name + (f"@box{sigma:g}" if sigma else "")
+    for m, c, (_, det) in zip(cfg.methods, controllers, noise):
+        n = m if (m.startswith("oracle") or m.startswith("ibvs")) else c.name + detector_suffix(det)
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
                "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
-    jobs = [(m, n, sigma) for m, n, (_, sigma) in zip(cfg.methods, names, noise)]
+    jobs = [(m, n, det) for m, n, (_, det) in zip(cfg.methods, names, noise)]
     tmp_videos = cfg.out.parent / f".{cfg.out.name}.videos-tmp"  # beside --out (which may hold old results until the end)
     if cfg.backend == "ray":
         from eval.parallel import run_ray
@@ -192,10 +202,10 @@ def run(cfg: EvalConfig) -> dict:
         env = ServoNavEnv(scenes=eset.scenes, resolution=res, max_steps=eset.max_steps)
         scored = {}
         try:
-            for (method, name, sigma), ctrl in zip(jobs, controllers):
+            for (method, name, det), ctrl in zip(jobs, controllers):
                 bar = tqdm(total=len(episodes), desc=f"eval {name}", unit="ep", file=sys.stderr, dynamic_ncols=True)
                 t0 = time.perf_counter()
-                recs, rows, video = score_episodes(env, ctrl, name, sigma, episodes, range(len(episodes)), cfg.video,
+                recs, rows, video = score_episodes(env, ctrl, name, det, episodes, range(len(episodes)), cfg.video,
                                                    tmp_videos, on_episode=lambda *_: bar.update(1))
                 bar.close()
                 scored[name] = (recs, rows, video, time.perf_counter() - t0)
@@ -241,12 +251,12 @@ def run(cfg: EvalConfig) -> dict:
     return results
 
 
-def score_episodes(env, ctrl, name: str, sigma: float, episodes: list, indices, n_video: int, video_dir: Path,
+def score_episodes(env, ctrl, name: str, det: tuple[float, float], episodes: list, indices, n_video: int, video_dir: Path,
                    on_episode=None) -> tuple[list, list, str | None]:
-    """Run ``ctrl`` on ``episodes[i]`` for ``i in indices`` (object goals: detector noise ``sigma``);
+    """Run ``ctrl`` on ``episodes[i]`` for ``i in indices`` (object goals: detector noise ``det``, see ``detector_of``);
     the first ``n_video`` episodes are also recorded to ``video_dir``. Returns the records, the
     episodes.csv rows and the video's file name (or None). Used by both backends."""
-    env.box_noise = sigma
+    env.box_noise, env.box_part = det
     recorder, video = None, None
     if n_video and any(i < n_video for i in indices):
         from eval.video import EpisodeRecorder

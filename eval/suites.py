@@ -6,6 +6,8 @@
 - ``table3``: IBVS variants by scene family (plus the given lvs run, the paper's last row);
 - ``noise``: offset-noise sigma and coverage sweeps of each given lvs run, smoothed as in the paper
   (the figure shows their mean, each run faintly);
+- ``detector``: on object goals, the crop from an imperfect detector (jittered and rescaled boxes,
+  partial detections) for each given method (the figure shows each method's mean over seeds);
 - ``corr``: correspondence estimated from RGB alone (DIS, SIFT, each ``corr:RUN``) against the GT
   map, on the dataset's frames (``eval.corrsuite``).
 """
@@ -19,7 +21,7 @@ import numpy as np
 
 from lvs.errors import UserError
 
-SUITES = ("table1", "table2", "table3", "noise", "corr")
+SUITES = ("table1", "table2", "table3", "noise", "detector", "corr")
 
 PAPER_TABLE1 = {  # success short / long
     "locomotion": (26.5, 18.2),
@@ -45,6 +47,8 @@ NOISE_SIGMAS = (0, 4, 8, 16, 32)
 NOISE_COVERAGES = (0.9, 0.8, 0.7, 0.6, 0.5)
 PAPER_SIGMA = (87.6, 86.6, 82.3, 79.9, 80.2)
 PAPER_COVERAGE = (86.5, 86.4, 85.1, 80.6, 77.0)
+DETECTOR_BOX = (0, 0.05, 0.1, 0.2, 0.3)  # sigma of the crop's shift and log-scale, of its size
+DETECTOR_PART = (0.25, 0.5)  # share of the crop cut off one side
 
 
 def _runs(methods: list[str]) -> list[str]:
@@ -60,6 +64,12 @@ def expand(suite: str, methods: list[str]) -> list[str]:
 
         return check_methods(methods)
     runs = _runs(methods)
+    if suite == "detector":  # every controller that reads the crop (the oracle drives to the true pose)
+        ms = [m for m in methods if m != "oracle"]
+        if not ms:
+            raise UserError("--suite detector needs --method RUN or an IBVS variant (the oracle does not read the crop)")
+        return [m + (f"@box{b:g}" if b else "") for m in dict.fromkeys(ms) for b in DETECTOR_BOX] \
+            + [f"{m}@part{q:g}" for m in dict.fromkeys(ms) for q in DETECTOR_PART]
     if suite == "table3":
         return list(dict.fromkeys(["oracle", *[k for k in PAPER_TABLE3 if k != "lvs"], *methods]))
     if not runs:
@@ -175,6 +185,8 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
             paper = paper or ("–", "–", "–")
             lines.append(f"| {label or key} (`{key}`) | " + " | ".join(ours) + f" | {_pct(r['success_rate'])} | {r['collisions']} / {r['episodes']} | "
                          + " | ".join(map(str, paper)) + " |")
+    elif suite == "detector":
+        lines += _detector_report(meth, names, out)
     else:
         import matplotlib
 
@@ -212,3 +224,42 @@ def report(suite: str, results: dict, names: dict[str, str], out: Path) -> str:
     text = "\n".join(lines) + "\n"
     (out / f"{suite}.md").write_text(text)
     return text
+
+
+def _detector_report(meth: dict, names: dict[str, str], out: Path) -> list[str]:
+    """Object reached against the detector's box noise and partial detections, one line per method
+    (runs that differ only in the seed folder, ``…-sK/``, are averaged); ``detector.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eval.runner import detector_of
+
+    rows: dict[str, dict] = {}  # method (seeds merged) -> detector setting -> object reached of each seed
+    for m, key in names.items():
+        base, det = detector_of(m)
+        label = re.sub(r"-s\d+(?=/|$|@)", "", base)
+        rows.setdefault(label, {}).setdefault(det, []).append(meth[key].get("object_success_rate", float("nan")))
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    lines = ["| method | seeds | " + " | ".join(f"box σ {b:g}" for b in DETECTOR_BOX) + " | "
+             + " | ".join(f"part {q:g}" for q in DETECTOR_PART) + " |", "|---|---|" + "---|" * (len(DETECTOR_BOX) + len(DETECTOR_PART))]
+    for i, (label, by) in enumerate(rows.items()):
+        mean = lambda d: float(np.mean(by.get(d, [float("nan")])))
+        box = [mean((b, 0.0)) for b in DETECTOR_BOX]
+        part = [mean((0.0, 0.0))] + [mean((0.0, q)) for q in DETECTOR_PART]
+        ax[0].plot(DETECTOR_BOX, [100 * v for v in box], "o-", color=f"C{i % 10}", label=label.split("/")[-2] if "/" in label else label)
+        ax[1].plot((0, *DETECTOR_PART), [100 * v for v in part], "o-", color=f"C{i % 10}")
+        lines.append(f"| {label} | {len(by.get((0.0, 0.0), []))} | " + " | ".join(_pct(v) for v in box) + " | "
+                     + " | ".join(_pct(v) for v in part[1:]) + " |")
+    ax[0].set_xlabel("detector box noise σ [of the crop's size]")
+    ax[1].set_xlabel("partial detection: share of the crop cut off one side")
+    ax[0].set_ylabel("object reached [%]")
+    ax[0].set_ylim(0, 100)
+    ax[0].legend(fontsize=7)
+    for a in ax:
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "detector.png", dpi=90)
+    plt.close(fig)
+    return lines

@@ -16,7 +16,7 @@ half of them where the scene has furniture. The crop is in ``info["goal_box"]`` 
 ``info["goal_object"]``; when an object-goal episode ends, ``info["object_success"]`` says whether
 the final view reaches the object (with ``object_iou`` and ``object_size_ratio``). An object-goal
 episode terminates when the view reaches the object (the true crop: ``box_noise`` > 0 gives the
-controllers a detector's jittered and rescaled crop instead) (the position need not be within 0.2 m:
+controllers a detector's jittered and rescaled crop instead, ``box_part`` > 0 one with a side cut off) (the position need not be within 0.2 m:
 ``info["success"]`` still reports that, the pose success); a view-goal episode at the pose success.
 """
 
@@ -42,7 +42,7 @@ from lvs.geometry import (
     move_pose,
     step_pose,
 )
-from lvs.objects import candidates, crop_box, furniture, jitter_box, mask_outside, object_labels, reached, restrict_map
+from lvs.objects import candidates, crop_box, furniture, jitter_box, mask_outside, object_labels, reached, restrict_map, truncate_box
 from lvs.scenes import SPLITS, ROBOT_RADIUS, default_scene_ids, load_scene
 from lvs.sim import World
 
@@ -67,6 +67,7 @@ class ServoNavEnv(gym.Env):
         correspondence: str = "gt",
         goal: str = "view",
         box_noise: float = 0.0,
+        box_part: float = 0.0,
     ):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
@@ -84,6 +85,7 @@ class ServoNavEnv(gym.Env):
                              "family has no furniture); use textured scenes, or goal='mixed' to give view goals there")
         self.goal_kind = goal
         self.box_noise = float(box_noise)  # object goals: detector noise, sigma of the crop's shift and log-scale (of its size)
+        self.box_part = float(box_part)  # and a partial detection: this share of the crop cut off one side
         self._object = None  # (object index, crop box) of the current episode's object goal
         self.resolution = check_resolution(resolution)
         self._estimator = None
@@ -214,9 +216,12 @@ class ServoNavEnv(gym.Env):
         if ep.extra.get("goal_object") is not None:  # an object goal: the controllers see its crop only
             self._object = (int(ep.extra["goal_object"]), tuple(int(v) for v in ep.extra["goal_box"]))
             self._box = self._object[1]
-            if self.box_noise > 0:  # an imperfect detector's crop, the same for every controller on this episode
-                key = zlib.crc32(repr((ep.scene, tuple(self.goal), tuple(self.pose))).encode())
-                self._box = jitter_box(self._box, self.box_noise, self.box_noise, self.goal_rgb.shape[:2], np.random.default_rng(key))
+            if self.box_noise > 0 or self.box_part > 0:  # an imperfect detector's crop, the same for every controller on this episode
+                rng = np.random.default_rng(zlib.crc32(repr((ep.scene, tuple(self.goal), tuple(self.pose))).encode()))
+                if self.box_noise > 0:
+                    self._box = jitter_box(self._box, self.box_noise, self.box_noise, self.goal_rgb.shape[:2], rng)
+                if self.box_part > 0:
+                    self._box = truncate_box(self._box, self.box_part, rng)
             self.goal_rgb = mask_outside(self.goal_rgb, self._box)
             self.goal_depth = mask_outside(self.goal_depth, self._box)
         start_view, self._start_view = self._start_view, None

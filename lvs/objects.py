@@ -153,3 +153,16 @@ def jitter_box(box, sigma: float, scale_sigma: float, shape: tuple[int, int], rn
     ny0, ny1 = int(round(cy - k * h / 2)), int(round(cy + k * h / 2))
     nx0, ny0 = min(max(nx0, 0), W - 2), min(max(ny0, 0), H - 2)
     return nx0, ny0, max(min(nx1, W), nx0 + 2), max(min(ny1, H), ny0 + 2)
+
+
+def truncate_box(box, part: float, rng: np.random.Generator):
+    """A partial detection: ``box`` without the strip of ``part`` of its width or height on one side
+    drawn at random (as an occluder or a mask that misses part of the object would leave it), at
+    least 2 px wide and high."""
+    x0, y0, x1, y1 = box
+    side = int(rng.integers(4))  # left, right, top, bottom
+    if side < 2:
+        cut = min(int(round(part * (x1 - x0))), x1 - x0 - 2)
+        return (x0 + cut, y0, x1, y1) if side == 0 else (x0, y0, x1 - cut, y1)
+    cut = min(int(round(part * (y1 - y0))), y1 - y0 - 2)
+    return (x0, y0 + cut, x1, y1) if side == 2 else (x0, y0, x1, y1 - cut)

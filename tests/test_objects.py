@@ -11,6 +11,7 @@ import pytest
 
 from lvs.controllers import Oracle
 from lvs.env import ServoNavEnv
+from lvs.errors import UserError
 from lvs.objects import OBJECT_SHARE, crop_box, iou, jitter_box, object_labels, reached, size_ratio
 from lvs.rollout import run_episode
 from lvs.sim import World
@@ -84,9 +85,20 @@ def test_a_noisy_detector_changes_the_crop_the_controllers_get_not_the_target(ob
     _, depth = world.render(ep.start_pose)
     labels = object_labels(depth, ep.start_pose, world.intrinsics, world.scene)
     assert object_env.object_outcome() == reached(labels, ep.extra["goal_object"], tuple(ep.extra["goal_box"]))
-    from eval.runner import box_noise_of
+    from eval.runner import detector_of
 
-    assert box_noise_of("runs/a@corr:runs/c@box0.15") == ("runs/a@corr:runs/c", 0.15) and box_noise_of("oracle") == ("oracle", 0.0)
+    assert detector_of("runs/a@corr:runs/c@box0.15") == ("runs/a@corr:runs/c", (0.15, 0.0)) and detector_of("oracle") == ("oracle", (0, 0))
+    assert detector_of("ibvs@part0.5@box.1") == ("ibvs", (0.1, 0.5))
+    with pytest.raises(UserError, match="@partP"):
+        detector_of("ibvs@part1")
+    object_env.box_part = 0.5  # a partial detection: half of the true crop cut off one side, inside it
+    obs, part = object_env.reset(options={"episode": ep})
+    object_env.box_part = 0.0
+    (a0, b0, a1, b1), (c0, d0, c1, d1) = info["goal_box"], part["goal_box"]
+    assert a0 <= c0 and b0 <= d0 and c1 <= a1 and d1 <= b1
+    assert abs((c1 - c0) * (d1 - d0) / ((a1 - a0) * (b1 - b0)) - 0.5) < 0.1
+    assert not obs["goal_rgb"][:d0].any() and not obs["goal_rgb"][d1:].any() and not obs["goal_rgb"][:, :c0].any()
+    assert object_env.object_outcome() == reached(labels, ep.extra["goal_object"], tuple(ep.extra["goal_box"]))  # the true crop
 
 
 def test_reaching_needs_overlap_and_size():
@@ -127,12 +139,25 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     res = json.loads((ev / "results.json").read_text())["methods"]
     assert res["oracle"]["object_episodes"] == 2 and res["oracle"]["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
     assert res["ibvs@box0.3"]["object_episodes"] == 2 and res["oracle"]["task_success_rate"] == 1.0
+    r = cli("eval", "--dataset", out, "--out", tmp_path / "det", "--suite", "detector", "--method", "ibvs")
+    assert r.returncode == 0, r.stderr[-2000:]
+    det = json.loads((tmp_path / "det" / "results.json").read_text())["methods"]
+    assert sorted(det) == sorted(["ibvs", "ibvs@box0.05", "ibvs@box0.1", "ibvs@box0.2", "ibvs@box0.3", "ibvs@part0.25", "ibvs@part0.5"])
+    assert all(m["object_episodes"] == 2 for m in det.values()) and (tmp_path / "det" / "detector.png").stat().st_size > 0
+    assert "| ibvs | 1 |" in (tmp_path / "det" / "detector.md").read_text()
     r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
     assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert "object reached" in (ev / "results.md").read_text()
     from eval.page import write
 
     assert "object reached" in (write([ev], tmp_path / "page") / "index.html").read_text()  # the results page shows it too and "object_success" in (ev / "episodes.csv").read_text()
+
+
+def test_detector_suite_needs_object_goals(tiny_datasets, tmp_path):
+    r = cli("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "ibvs")
+    assert r.returncode == 2 and "has none" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "d").exists()
+    r = cli("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "oracle")
+    assert r.returncode == 2 and "does not read the crop" in r.stderr and not (tmp_path / "d").exists()
 
 
 def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):

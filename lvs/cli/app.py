@@ -228,7 +228,7 @@ def evaluate(
     video: Annotated[int, typer.Option(help="Record the first N episodes of every method as videos/METHOD.mp4: current view, goal view, coloured correspondence and the action values (the paper's Figure 1).")] = 0,
     suite: Annotated[
         Optional[str],
-        typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of the first run given), corr (correspondence estimators against the GT map: dis, sift and each --method corr:CORR_RUN); the paper's figures are printed beside ours."),
+        typer.Option(help="table1 (perception inputs: give the pretrain or finetune runs), table2 (rewards: give lvs finetune runs trained with different --reward / --distance), table3 (IBVS variants by family, plus any --method), noise (sigma / coverage sweeps of each run given), detector (on an object-goal dataset: each --method with the detector's crop jittered, @box0.05 … @box0.3, and cut, @part0.25 / @part0.5), corr (correspondence estimators against the GT map: dis, sift and each --method corr:CORR_RUN); the paper's figures are printed beside ours."),
     ] = None,
     backend: Annotated[str, typer.Option(help="Where chunks of each method's episodes run: " + BACKEND_HELP)] = "local",
     ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,

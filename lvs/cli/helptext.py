@@ -12,7 +12,8 @@ METHOD_HELP = (
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), @validP (with @corr: pixels valid above co-visibility probability P, 0.5 by default), and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8). Any method may end in @boxS: on object-goal episodes its crop comes "
-    "from a noisy detector (the box shifted and rescaled with sigma S of its size; e.g. oracle@box0.1)."
+    "from a noisy detector (the box shifted and rescaled with sigma S of its size; e.g. ibvs@box0.1), and in @partP: "
+    "a partial detection, the share P of the crop cut off one side (e.g. RUN@part0.25)."
 )
 
 BENCH_HELP = "Print benchmark figures as JSON: bare render fps at 64/128/256, correspondence + overlap ms per frame and its share of a render, env step fps beside bare render fps, datagen frames/s (1 and 2 workers), oracle success rate and bytes per frame, pretrain ms per step of every model at 128/256 and loader samples/s against what training consumes, finetune collector env steps/s beside bare render fps, ms per DQN update at batch 128 per CPU variant and the extrapolated hours of the paper's 50k updates; the correspondence estimator's training ms per step, inference ms per pair (batch 1 and 128), estimator + policy ms per servo step, and the collector's env steps/s with the estimator beside the GT map."

@@ -134,6 +134,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
             c = r / "corr" / "best"
             steps.append(("eval-objects-rgb", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-rgb",
                                                *m(f"{p}@corr:{c}" for p in view + mixed), "--method", f"ibvs-corr:{c}-gtdepth@gain0.3"]))
+        steps.append(("eval-objects-detector", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-detector", "--suite",
+                                                "detector", "--method", "ibvs", *m(mixed)]))
         steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
         objects = [ft("lvs-mixed", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
@@ -157,7 +159,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         evals.append(ev / "objects-view")
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
-        steps.append(("report-objects", ["report", "page", ev / "objects", *((ev / "objects-rgb",) if s.corr_steps else ()), *objects,
+        steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-detector",
+                                         *((ev / "objects-rgb",) if s.corr_steps else ()), *objects,
                                          "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
