@@ -92,11 +92,12 @@ def finetune_report(runs: list[Path]) -> str:
             lines.append(f"| {r.name} | – | no evaluations (run without --val) | | | | | |")
             continue
         a, z = ev[0], ev[-1]
-        best = max(ev, key=lambda x: x.get("eval_task_success_rate", x["eval_success_rate"]))  # what chose best/
+        chose = lambda x: x.get("eval_task_success_rate", x["eval_success_rate"])  # what chose best/
+        best = max(ev, key=chose)
         f = lambda x: f"{_pct(x['eval_success_rate'])} ({_pct(x['eval_success_rate_short'])} / {_pct(x['eval_success_rate_long'])})"
         med = ms[len(ms) // 2] if ms else float("nan")
         curve = " → ".join(f"{100 * x['eval_success_rate']:.0f}" for x in ev)
-        lines.append(f"| {r.name} | {z['updates']} | {f(a)} | {_pct(best['eval_success_rate'])} ({best['updates']}) | {f(z)} | "
+        lines.append(f"| {r.name} | {z['updates']} | {f(a)} | {_pct(chose(best))} ({best['updates']}) | {f(z)} | "
                      f"{z['eval_spl']:.3f} | {med:.0f} | {curve} |")
     return "\n".join(lines) + "\n"
 
