@@ -61,7 +61,7 @@ SCALES = {
     # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure, no images-only block
     "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
                      finetune_steps=2000, rewards=(), noise=False, corr_steps=0, objects=False),
-    # 3 minutes: the machinery end to end (the slow test runs it)
+    # about 5 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
                    seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10, corr_steps=3,
                    extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile")),
@@ -252,7 +252,7 @@ def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str]
 
 def reproduce(
     out: Annotated[Path, typer.Option(help="Folder for the datasets, runs, evaluations and the report.")] = Path("out/reproduce"),
-    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (3 min).")] = "paper",
+    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (5 min).")] = "paper",
     workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
     only: Annotated[Optional[list[str]], typer.Option(help="Run only the steps whose name matches this glob (repeatable), e.g. 'eval-*'; --dry-run lists the names.")] = None,
