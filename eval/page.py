@@ -27,6 +27,7 @@ import numpy as np
 
 from eval.pageplots import curves_plot, pretrain_plot
 from lvs.errors import UserError
+from lvs.metrics import chosen_success
 
 RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
@@ -176,13 +177,12 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
         ident = cfg.get("identity", {})
         val = val_of(cfg)
         m = read_metrics(p) if (p / "metrics.jsonl").exists() else []
-        key = "eval_success_rate" if cfg["kind"] == "lvs-finetune" else "val_accuracy"
-        at = "updates" if cfg["kind"] == "lvs-finetune" else "step"
-        if any("eval_task_success_rate" in x for x in m):  # crop goals in --val: what chose best/
-            key = "eval_task_success_rate"
+        ft = cfg["kind"] == "lvs-finetune"
+        key, at = ("eval_success_rate", "updates") if ft else ("val_accuracy", "step")
+        score = (lambda x: chosen_success(x, "eval_")) if ft else (lambda x: x[key])  # what chose best/
         ev = [x for x in m if key in x]
-        best = max(ev, key=lambda x: x[key]) if ev else None
-        f = lambda x: _pct(x[key]) if x else "–"
+        best = max(ev, key=score) if ev else None
+        f = lambda x: _pct(score(x)) if x else "–"
         rows.append([p.name, cfg["kind"].removeprefix("lvs-"), cfg.get("model", {}).get("name", "?"), str(ident.get("seed", "?")),
                      str(cfg.get("steps", "?")), f"{val[0]} ({val[1]}{' - chosen on test' if val[1] == 'test' else ''})" if val else "– (none)",
                      f(ev[0] if ev else None), f"{f(best)} ({best[at]})" if best else "–", f(ev[-1] if ev else None)])

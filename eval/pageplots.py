@@ -3,8 +3,9 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
+
+from eval.suites import seed_group
 
 
 def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> Path | None:
@@ -29,7 +30,7 @@ def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], o
     fig, ax = plt.subplots(figsize=(7.5, 4))
     groups: list[str] = []  # runs that differ only in seed share a colour (and one legend entry)
     for p, c in ft:
-        g = re.sub(r"-s\d+$", "", p.name)
+        g = seed_group(p.name)
         first = g not in groups
         if first:
             groups.append(g)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from lvs.errors import UserError
+from lvs.metrics import chosen_success
 
 
 def _run_kind(run: Path, kinds: tuple[str, ...]) -> dict:
@@ -92,7 +93,7 @@ def finetune_report(runs: list[Path]) -> str:
             lines.append(f"| {r.name} | – | no evaluations (run without --val) | | | | | |")
             continue
         a, z = ev[0], ev[-1]
-        chose = lambda x: x.get("eval_task_success_rate", x["eval_success_rate"])  # what chose best/
+        chose = lambda x: chosen_success(x, "eval_")  # what chose best/
         best = max(ev, key=chose)
         f = lambda x: f"{_pct(x['eval_success_rate'])} ({_pct(x['eval_success_rate_short'])} / {_pct(x['eval_success_rate_long'])})"
         med = ms[len(ms) // 2] if ms else float("nan")

@@ -51,6 +51,12 @@ DETECTOR_BOX = (0, 0.05, 0.1, 0.2, 0.3)  # sigma of the crop's shift and log-sca
 DETECTOR_PART = (0.25, 0.5)  # share of the crop cut off one side
 
 
+def seed_group(name: str) -> str:
+    """A run folder's or method's name without its seed folder's ``-sK`` (a plot's grouping by name;
+    the page's tables group by the runs' configs instead)."""
+    return re.sub(r"-s\d+(?=/|$|@)", "", name)
+
+
 def _runs(methods: list[str]) -> list[str]:
     return [m for m in methods if m != "oracle" and not m.startswith("ibvs")]
 
@@ -239,7 +245,7 @@ def _detector_report(meth: dict, names: dict[str, str], out: Path) -> list[str]:
     rows: dict[str, dict] = {}  # method (seeds merged) -> detector setting -> object reached of each seed
     for m, key in names.items():
         base, det = detector_of(m)
-        label = re.sub(r"-s\d+(?=/|$|@)", "", base)
+        label = seed_group(base)
         rows.setdefault(label, {}).setdefault(det, []).append(meth[key].get("object_success_rate", float("nan")))
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
     lines = ["| method | seeds | " + " | ".join(f"box σ {b:g}" for b in DETECTOR_BOX) + " | "

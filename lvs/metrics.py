@@ -56,6 +56,13 @@ def _rate(records) -> dict:
     return {"rate": (k / len(records)) if records else float("nan"), "ci95": [lo, hi], "n": len(records)}
 
 
+def chosen_success(summary: dict, prefix: str = "") -> float:
+    """What chooses a finetune's ``best/`` on --val: each goal's own success where the val split has
+    crop goals (``task_success_rate``), else the success rate. ``prefix``: ``"eval_"`` for a row of
+    a run's metrics.jsonl."""
+    return summary.get(prefix + "task_success_rate", summary[prefix + "success_rate"])
+
+
 def summarize(records) -> dict:
     """The CONTRACTS §4 fields (plus intervals, per-family rates and more) for one method."""
     from lvs.scenes import parse_scene_id

@@ -119,7 +119,9 @@ def run(cfg: FinetuneConfig) -> Path:
     def keep_evaluated(r: dict, u: int) -> None:
         """Every evaluated policy under ``evals/update-N/`` (for test curves by ``lvs eval``); the
         best on --val so far (the starting policy included) as ``best/``."""
-        score = r.get("task_success_rate", r["success_rate"])
+        from lvs.metrics import chosen_success
+
+        score = chosen_success(r)
         meta = {**full_cfg, "evaluated_updates": u, "val_success": score}
         save_model(net, run_dir / "evals" / f"update-{u:07d}", meta)
         if score > state["best_success"]:
