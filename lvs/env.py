@@ -12,7 +12,8 @@ in ``info["correspondence_gt"]``, for comparison and never for the policy.
 
 ``goal="object"`` makes every goal an object crop (``lvs.objects``: the goal view black outside a
 furniture piece's box, the map restricted to matches inside it; textured scenes only), ``"mixed"``
-half of them where the scene has furniture. The crop is in ``info["goal_box"]`` and
+half of them where the scene has furniture (``crop_share=P``: a crop in the share P of the
+episodes, each drawn on a furnished scene, and view goals on any scene in the others). The crop is in ``info["goal_box"]`` and
 ``info["goal_object"]``; when an object-goal episode ends, ``info["object_success"]`` says whether
 the final view reaches the object (with ``object_iou`` and ``object_size_ratio``). An object-goal
 episode terminates when the view reaches the object (the true crop: ``box_noise`` > 0 gives the
@@ -68,6 +69,7 @@ class ServoNavEnv(gym.Env):
         goal: str = "view",
         box_noise: float = 0.0,
         box_part: float = 0.0,
+        crop_share: float | None = None,
     ):
         if scenes is None:
             scenes = [DEFAULT_SCENE]
@@ -84,6 +86,12 @@ class ServoNavEnv(gym.Env):
             raise ValueError(f"goal='object' needs furniture, and scenes {', '.join(self.scene_ids)} have none (the nontextured "
                              "family has no furniture); use textured scenes, or goal='mixed' to give view goals there")
         self.goal_kind = goal
+        if crop_share is not None and not (goal == "mixed" and 0.0 <= crop_share <= 1.0):
+            raise ValueError(f"crop_share={crop_share!r} needs goal='mixed' and a share from 0 to 1")
+        self.crop_share = crop_share  # mixed: the share of crop goals, on furnished scenes (None: half, where there is furniture)
+        self._furnished = [sid for sid in self.scene_ids if furniture(load_scene(sid))] if crop_share is not None else []
+        if crop_share and not self._furnished:
+            raise ValueError(f"crop_share={crop_share} needs furniture, and scenes {', '.join(self.scene_ids)} have none")
         self.box_noise = float(box_noise)  # object goals: detector noise, sigma of the crop's shift and log-scale (of its size)
         self.box_part = float(box_part)  # and a partial detection: this share of the crop cut off one side
         self._object = None  # (object index, crop box) of the current episode's object goal
@@ -140,9 +148,11 @@ class ServoNavEnv(gym.Env):
         """A start/goal pair with the paper's rules and at least 1/256 image overlap."""
         need = min_overlap(self.resolution, self.resolution)
         # the goal kind is drawn once per episode (not per try: object tries fail more often)
-        want_object = self.goal_kind == "object" or (self.goal_kind == "mixed" and rng.random() < 0.5)
+        share = 0.5 if self.crop_share is None else self.crop_share
+        want_object = self.goal_kind == "object" or (self.goal_kind == "mixed" and rng.random() < share)
+        pool = self._furnished if want_object and self.crop_share is not None else self.scene_ids
         for _ in range(self.max_sample_tries):
-            sid = scene or self.scene_ids[int(rng.integers(len(self.scene_ids)))]
+            sid = scene or pool[int(rng.integers(len(pool)))]
             world = self.world_for(sid)
             start, why = sample_start(world.scene, rng)
             if start is None:

@@ -194,6 +194,25 @@ def test_mixed_goals_are_about_half_crops_where_there_is_furniture():
     assert 12 <= n <= 28  # drawn once per episode: failed object tries do not turn into view goals
 
 
+def test_crop_share_draws_crops_on_furnished_scenes_and_view_goals_anywhere(tmp_path):
+    from train.configs import FinetuneConfig
+    from train.envpool import env_kwargs
+
+    env = ServoNavEnv(scenes=["nontextured_0000", SCENE], resolution=64, goal="mixed", crop_share=0.75)
+    eps = [env.sample_episode(np.random.default_rng(i)) for i in range(24)]
+    env.close()
+    crops = [ep for ep in eps if "goal_object" in ep.extra]
+    assert 12 <= len(crops) <= 23 and all(ep.scene == SCENE for ep in crops)
+    assert any(ep.scene == "nontextured_0000" for ep in eps)  # view goals on every scene
+    with pytest.raises(ValueError, match="needs goal='mixed'"):
+        ServoNavEnv(scenes=[SCENE], resolution=64, goal="view", crop_share=0.5)
+    with pytest.raises(ValueError, match="needs furniture"):
+        ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="mixed", crop_share=0.5)
+    assert env_kwargs(FinetuneConfig(out=tmp_path / "ft", model="lvs", goal="mixed", crop_share=0.5), 128)["crop_share"] == 0.5
+    r = cli("finetune", "--model", "lvs", "--crop-share", "0.5", "--out", tmp_path / "x")
+    assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "x").exists()
+
+
 def test_task_success_is_each_goals_own_success():
     """What chooses a --goal mixed finetune's best/: the object reached for a crop goal, the pose for a view goal."""
     from lvs.metrics import summarize

@@ -195,6 +195,8 @@ class FinetuneConfig:
     """Estimator run whose maps the env workers give the policy (RGB only). Default: the init run's --corr (none: the GT map)."""
     goal: str | None = None
     """Training goals: view (whole views, the default), object (furniture crops; textured scenes only) or mixed (half crops)."""
+    crop_share: float | None = None
+    """With --goal mixed: the share of episodes with a crop goal, each on a furnished scene (default: half of the episodes, a view goal where the scene has no furniture: about 1 in 5 on the train split)."""
     # --- DQN (the paper, the authors' code)
     batch_size: int = 128
     """Minibatch size."""
@@ -298,6 +300,8 @@ class FinetuneConfig:
         check_device(self.device)
         if self.goal not in (None, "view", "object", "mixed"):
             raise UserError(f"unknown --goal {self.goal!r}; use view, object or mixed")
+        if self.crop_share is not None and not (self.goal == "mixed" and 0 <= self.crop_share <= 1):
+            raise UserError(f"--crop-share {self.crop_share} needs --goal mixed and a share from 0 to 1")
         if self.goal == "object":
             from lvs.objects import furniture
             from lvs.scenes import default_scene_ids, load_scene

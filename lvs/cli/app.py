@@ -192,6 +192,7 @@ def finetune(
     smooth: Annotated[Optional[int], typer.Option(help=doc(FT, "smooth"))] = None,
     corr: Annotated[Optional[Path], typer.Option(help=doc(FT, "corr"))] = None,
     goal: Annotated[Optional[str], typer.Option(help=doc(FT, "goal"))] = None,
+    crop_share: Annotated[Optional[float], typer.Option(help=doc(FT, "crop_share"))] = None,
     eval_every: Annotated[int, typer.Option(help=doc(FT, "eval_every"))] = FT.eval_every,
     eval_episodes: Annotated[Optional[int], typer.Option(help=doc(FT, "eval_episodes"))] = None,
     checkpoint_every: Annotated[int, typer.Option(help=doc(FT, "checkpoint_every"))] = FT.checkpoint_every,
@@ -209,7 +210,7 @@ def finetune(
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
         eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth, corr=str(corr) if corr else None, goal=goal,
-        oracle_margin=oracle_margin, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
+        crop_share=crop_share, oracle_margin=oracle_margin, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=checkpoint_every, scenes=list(scene or []),
         workers=workers, amp=amp, compile=compile, threads=threads, device=device, seed=seed,
     )
     from train.finetune import run
