@@ -56,6 +56,7 @@ class DatagenConfig:
     scenes: list[str] = field(default_factory=list)
     argv: list[str] = field(default_factory=list)
     goal: str = "view"  # view | object (a furniture crop, lvs.objects) | mixed (half object where there is furniture)
+    crop_share: float | None = None  # mixed: this share of crop goals, each on a furnished scene (the env draws the scenes)
     backend: str = "local"  # local (process pool) | ray (Ray tasks, lvs.backend): the same data either way
     ray_address: str | None = None
 
@@ -91,6 +92,11 @@ class DatagenConfig:
         if self.goal == "object" and bare:
             raise UserError(f"--goal object: scenes {', '.join(bare)} have no furniture (the nontextured family has none); "
                             "give --scene of textured scenes, or --goal mixed to give view goals there")
+        if self.crop_share is not None:
+            if not (self.goal == "mixed" and 0 <= self.crop_share <= 1):
+                raise UserError(f"--crop-share {self.crop_share} needs --goal mixed and a share from 0 to 1")
+            if self.crop_share and len(bare) == len(self.scenes):
+                raise UserError(f"--crop-share {self.crop_share}: scenes {', '.join(bare)} have no furniture; add textured scenes")
 
     def identity(self) -> dict:
         """What defines the data: two runs with the same identity write the same episodes."""
@@ -104,6 +110,7 @@ class DatagenConfig:
             "scenes": list(self.scenes),
             "version": __version__,
             **({"goal": self.goal} if self.goal != "view" else {}),  # view datasets keep their older identity
+            **({"crop_share": self.crop_share} if self.crop_share is not None else {}),
         }
 
     @property
@@ -130,7 +137,8 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
     from lvs.rollout import run_episode
 
     rng = episode_rng(cfg.seed, cfg.split, index)
-    scene = cfg.scenes[index % len(cfg.scenes)]
+    # the scenes in turn; with --crop-share the env draws them (crops only on furnished scenes)
+    scene = cfg.scenes[index % len(cfg.scenes)] if cfg.crop_share is None else None
     before = Counter(env.rejections)
     rejections: Counter = Counter()
     for _ in range(MAX_PAIR_TRIES):
@@ -229,8 +237,9 @@ def _worker_env(cfg: DatagenConfig):
     global _ENV
     from lvs.env import ServoNavEnv
 
-    if _ENV is None or _ENV.resolution != cfg.resolution or _ENV.goal_kind != cfg.goal:
-        _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps, goal=cfg.goal)
+    if _ENV is None or (_ENV.resolution, _ENV.goal_kind, _ENV.crop_share) != (cfg.resolution, cfg.goal, cfg.crop_share):
+        _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps, goal=cfg.goal,
+                           crop_share=cfg.crop_share)
     return _ENV
 
 

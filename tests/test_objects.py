@@ -211,6 +211,14 @@ def test_crop_share_draws_crops_on_furnished_scenes_and_view_goals_anywhere(tmp_
     assert env_kwargs(FinetuneConfig(out=tmp_path / "ft", model="lvs", goal="mixed", crop_share=0.5), 128)["crop_share"] == 0.5
     r = cli("finetune", "--model", "lvs", "--crop-share", "0.5", "--out", tmp_path / "x")
     assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "x").exists()
+    # datagen: the env draws the scenes, so a crop share of 1 is all crops even on a split with bare scenes
+    r = cli("datagen", "--split", "val", "--goal", "mixed", "--crop-share", 1, "--episodes", 2, "--resolution", 64,
+            "--out", tmp_path / "d")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((tmp_path / "d" / "meta" / "lvs.json").read_text())
+    assert all(e["extra"]["goal_object"] >= 0 and e["scene"].startswith("textured") for e in meta["episodes"])
+    r = cli("datagen", "--split", "val", "--crop-share", 0.5, "--episodes", 2, "--resolution", 64, "--out", tmp_path / "v")
+    assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "v").exists()
 
 
 def test_task_success_is_each_goals_own_success():

@@ -97,6 +97,7 @@ def datagen(
         Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes.")
     ] = None,
     goal: Annotated[str, typer.Option(help="view (the goal is a whole view), object (a furniture piece's crop: the goal view black outside its box, the map restricted to it; textured scenes only) or mixed (half object goals where a scene has furniture).")] = "view",
+    crop_share: Annotated[Optional[float], typer.Option(help="With --goal mixed: the share of episodes with a crop goal, each on a furnished scene drawn at random (the others: view goals on any scene). Default: half of the episodes on the furnished scenes, the scenes in turn.")] = None,
     backend: Annotated[str, typer.Option(help="Where shards run: " + BACKEND_HELP)] = "local",
     ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,
 ) -> None:
@@ -115,7 +116,7 @@ def datagen(
         max_steps=max_steps,
         scenes=list(scene or []),
         argv=["lvs", *sys.argv[1:]] if sys.argv and sys.argv[0].endswith("lvs") else [],
-        goal=goal, backend=backend, ray_address=ray_address,
+        goal=goal, crop_share=crop_share, backend=backend, ray_address=ray_address,
     )
     path = run(cfg)
     typer.echo(str(path))
