@@ -19,7 +19,8 @@ _CACHE: dict = {}
 
 def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, det: tuple[float, float], seed: int,
                 indices: list[int], n_video: int, video_dir: str, progress, token: str):
-    from eval.runner import make_controller, score_episodes
+    from eval.methods import make_controller
+    from eval.runner import score_episodes
     from lvs.backend import enter_task
     from lvs.dataset import load_episodes
     from lvs.env import ServoNavEnv

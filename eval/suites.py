@@ -240,7 +240,7 @@ def _detector_report(meth: dict, names: dict[str, str], out: Path) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from eval.runner import detector_of
+    from eval.methods import detector_of
 
     rows: dict[str, dict] = {}  # method (seeds merged) -> detector setting -> object reached of each seed
     for m, key in names.items():

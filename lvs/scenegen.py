@@ -107,34 +107,29 @@ def _wall_runs(lab: np.ndarray, doors: set) -> list[tuple[int, float, float, flo
     nx, ny = lab.shape
     pad = -np.ones((nx + 2, ny + 2), dtype=int)
     pad[1:-1, 1:-1] = lab
+    return _runs_along(pad, doors, 0, nx, ny) + _runs_along(pad, doors, 1, ny, nx)
+
+
+def _runs_along(pad: np.ndarray, doors: set, axis: int, n_walls: int, n_cells: int) -> list:
+    """The merged runs of one axis: wall ``k`` lies between cells ``k - 1`` and ``k`` across the axis,
+    and a run goes on while the pair of rooms it separates stays the same (doors cut it)."""
     runs = []
-    # walls at x = i (between column i-1 and i), spanning y
-    for i in range(nx + 1):
-        cur = None
-        for j in range(ny + 1):
+    for k in range(n_walls + 1):
+        cur = None  # (first cell, rooms) of the open run
+        for m in range(n_cells + 1):
             edge = None
-            if j < ny:
-                a, b = pad[i, j + 1], pad[i + 1, j + 1]
-                if a != b and (i - 1, j, 0) not in doors:
+            if m < n_cells:
+                if axis == 0:  # a wall at x = k, between columns k - 1 and k
+                    a, b, door = pad[k, m + 1], pad[k + 1, m + 1], (k - 1, m, 0)
+                else:  # at y = k
+                    a, b, door = pad[m + 1, k], pad[m + 1, k + 1], (m, k - 1, 1)
+                if a != b and door not in doors:
                     edge = (a, b)
-            if cur is not None and (edge != cur[2]):
-                runs.append((0, float(i), float(cur[0]), float(j), cur[2]))
+            if cur is not None and edge != cur[1]:
+                runs.append((axis, float(k), float(cur[0]), float(m), cur[1]))
                 cur = None
             if edge is not None and cur is None:
-                cur = (j, None, edge)
-    for j in range(ny + 1):
-        cur = None
-        for i in range(nx + 1):
-            edge = None
-            if i < nx:
-                a, b = pad[i + 1, j], pad[i + 1, j + 1]
-                if a != b and (i, j - 1, 1) not in doors:
-                    edge = (a, b)
-            if cur is not None and (edge != cur[2]):
-                runs.append((1, float(j), float(cur[0]), float(i), cur[2]))
-                cur = None
-            if edge is not None and cur is None:
-                cur = (i, None, edge)
+                cur = (m, edge)
     return runs
 
 

@@ -126,7 +126,7 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
 def test_policy_and_ibvs_run_on_the_estimated_map(corr_run, tiny_datasets, tmp_path):
     from lvs.dataset import load_episodes
     from lvs.rollout import run_episode
-    from eval.runner import make_controller
+    from eval.methods import make_controller
     from lvs.env import ServoNavEnv
 
     _, test = tiny_datasets

@@ -267,7 +267,7 @@ def test_keypoint_matches_do_not_depend_on_what_the_process_ran_before(textured_
 
 
 def test_eval_help_lists_every_variant():
-    from eval.runner import IBVS_VARIANTS
+    from eval.methods import IBVS_VARIANTS
 
     r = _lvs("eval", "--help")
     assert r.returncode == 0

@@ -97,7 +97,7 @@ def test_ibvs_continuous_execution_drives_the_env(textured_scene):
 
 
 def test_ibvs_options_parse_and_bad_ones_are_user_errors():
-    from eval.runner import make_ibvs
+    from eval.methods import make_ibvs
     from lvs.errors import UserError
 
     c = make_ibvs("ibvs-gt4-gtdepth@continuous@gain0.5@stop9@margin15@grid13")

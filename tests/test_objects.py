@@ -85,7 +85,7 @@ def test_a_noisy_detector_changes_the_crop_the_controllers_get_not_the_target(ob
     _, depth = world.render(ep.start_pose)
     labels = object_labels(depth, ep.start_pose, world.intrinsics, world.scene)
     assert object_env.object_outcome() == reached(labels, ep.extra["goal_object"], tuple(ep.extra["goal_box"]))
-    from eval.runner import detector_of
+    from eval.methods import detector_of
 
     assert detector_of("runs/a@corr:runs/c@box0.15") == ("runs/a@corr:runs/c", (0.15, 0.0)) and detector_of("oracle") == ("oracle", (0, 0))
     assert detector_of("ibvs@part0.5@box.1") == ("ibvs", (0.1, 0.5))

@@ -1,0 +1,102 @@
+"""What ``lvs eval --method`` names: the oracle, an IBVS variant with its options, or a policy run
+with its correspondence source, each with an optional imperfect detector for object goals."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+from eval.ibvs import DEPTHS, FEATURES, IBVS
+from lvs.controllers import Oracle
+from lvs.errors import UserError
+
+IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
+
+
+IBVS_OPTIONS = ("@continuous, @gainG, @stopPX2 (mean squared error at 256x256), @marginPX (grid margin at 256x256), "
+                "@gridN (N x N grid), @minvM (stop when the step toward the virtual target is below M metres), @turnDEG (largest turn per step), @mediandepth / @pointdepth (the features' median depth for all, the default with noisy depth, or each its own)")
+
+
+def make_ibvs(method: str, seed: int = 0) -> IBVS:
+    """``ibvs[-FEATURES-DEPTH][@option...]``, e.g. ``ibvs-gt4-gtdepth@continuous@gain0.5``, or with
+    the learned estimator's features ``ibvs-corr:CORR_RUN-DEPTH``."""
+    base, *opts = method.split("@")
+    base = "ibvs-gt4-gtdepth" if base == "ibvs" else base
+    parts = base.split("-")
+    corr_run = None
+    if base.startswith("ibvs-corr:") and base.rsplit("-", 1)[-1] in DEPTHS:
+        feat, depth = base[5:].rsplit("-", 1)
+        corr_run, parts = feat[5:], ["ibvs", "corr", depth]
+    elif base not in IBVS_VARIANTS or len(parts) != 3:
+        raise UserError(f"unknown method {method!r}; IBVS variants are {', '.join(IBVS_VARIANTS)}, and ibvs-corr:CORR_RUN-DEPTH")
+    kw: dict = {}
+    for o in opts:
+        try:
+            if o == "continuous":
+                kw["continuous"] = True
+            elif o in ("mediandepth", "pointdepth"):
+                kw["median_depth"] = o == "mediandepth"
+            elif o.startswith("gain"):
+                kw["gain"] = float(o[4:])
+            elif o.startswith("stop"):
+                kw["stop_mse"] = float(o[4:])
+            elif o.startswith("margin"):
+                kw["margin_px"] = float(o[6:])
+            elif o.startswith("grid"):
+                kw["grid"] = int(o[4:])
+            elif o.startswith("minv"):
+                kw["min_v"] = float(o[4:])
+            elif o.startswith("turn"):
+                kw["max_turn"] = math.radians(float(o[4:]))
+            else:
+                raise ValueError(o)
+        except ValueError:
+            raise UserError(f"unknown IBVS option @{o} in {method!r}; use {IBVS_OPTIONS}") from None
+    bad = [k for k, ok in (("grid", kw.get("grid", 2) >= 2), ("margin", 0 <= kw.get("margin_px", 0) < 127),
+                           ("gain", kw.get("gain", 1) > 0), ("stop", kw.get("stop_mse", 0) >= 0),
+                           ("minv", kw.get("min_v", 0) >= 0), ("turn", 0 < kw.get("max_turn", 0.1) <= math.pi / 4)) if not ok]
+    if bad:
+        raise UserError(f"IBVS option @{bad[0]} out of range in {method!r}: need @grid >= 2, 0 <= @margin < 127, "
+                        "@gain > 0, @stop >= 0, @minv >= 0, 0 < @turn <= 45")
+    ctrl = IBVS(parts[1], parts[2], seed=seed, corr_run=corr_run, **kw)
+    ctrl.name = method
+    return ctrl
+
+
+def detector_of(method: str) -> tuple[str, tuple[float, float]]:
+    """``METHOD@boxS@partP`` -> (METHOD, (S, P)): on object goals, the crop comes from an imperfect
+    detector: shifted and rescaled with sigma S of its size (``lvs.objects.jitter_box``), and with
+    the share P of it cut off one side (``lvs.objects.truncate_box``)."""
+    keep, det = [], {"box": 0.0, "part": 0.0}
+    for i, part in enumerate(method.split("@")):
+        m = re.fullmatch(r"(box|part)(\d+\.?\d*|\.\d+)", part) if i else None
+        if m:
+            det[m.group(1)] = float(m.group(2))
+        else:
+            keep.append(part)
+    if not det["part"] < 1:
+        raise UserError(f"{method}: @partP cuts the share P of the crop off one side; use 0 <= P < 1")
+    return "@".join(keep), (det["box"], det["part"])
+
+
+def detector_suffix(det: tuple[float, float]) -> str:
+    return (f"@box{det[0]:g}" if det[0] else "") + (f"@part{det[1]:g}" if det[1] else "")
+
+
+def make_controller(method: str, resolution: int, seed: int = 0):
+    if method == "oracle":
+        return Oracle()
+    if method.startswith("ibvs"):
+        return make_ibvs(method, seed)
+    path, *opts = method.split("@")
+    if not Path(path).exists():
+        raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")
+    from lvs.sources import CorrespondenceSource
+    from train.policy import PolicyController
+
+    ctrl = PolicyController.from_run(Path(path), CorrespondenceSource.parse(opts) if opts else None, seed=seed)
+    if ctrl.resolution != resolution:
+        raise UserError(f"{path} was trained at {ctrl.resolution}x{ctrl.resolution} but the test dataset is "
+                        f"{resolution}x{resolution}; evaluate on a dataset of the policy's resolution")
+    return ctrl
