@@ -86,3 +86,15 @@ def share_cores() -> int | None:
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
     return n
+
+
+def bf16_native() -> bool:
+    """Whether this CPU computes bfloat16 in hardware (AMX or AVX-512 BF16, from Linux's
+    ``/proc/cpuinfo``). Autocast to bfloat16 pays off there; elsewhere it is emulated: on an AVX2
+    EPYC a DQN update at 128x128 took 3.35 s with it against 0.46 s in float32."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags

@@ -13,3 +13,14 @@ def test_update_benchmark_runs_the_default_finetune_update(amp, channels_last):
 
     ms = _update_ms(64, 8, 1, amp, channels_last, False)
     assert math.isfinite(ms) and ms > 0
+
+
+def test_bfloat16_autocast_is_on_only_where_the_cpu_has_it_in_hardware(tmp_path):
+    """An emulated bfloat16 (AVX2) made a finetune update 7x slower, so the default follows the CPU."""
+    from lvs.proc import bf16_native
+    from train.configs import FinetuneConfig
+
+    flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    assert bf16_native() == ("amx_bf16" in flags or "avx512_bf16" in flags)
+    assert FinetuneConfig(out=tmp_path / "f", model="lvs").amp is None  # resolved by the run
+    assert FinetuneConfig(out=tmp_path / "g", model="lvs", amp=True).amp is True

@@ -180,11 +180,14 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
         f"collector_over_render_{resolution}_1_worker": round(c1 / render, 3),
         f"collector_over_render_{resolution}_2_workers": round(c2 / render, 3),
         "torch_threads": torch.get_num_threads(),
+        "bf16_native": bf16_native(),
     }
     step_med = 1.0 / c2
+    from lvs.proc import bf16_native
+
     variants = [("float32", False, False, False), ("channels_last", False, True, False), ("channels_last_bf16", True, True, False)]
-    if compile:
-        variants.append(("channels_last_bf16_compile", True, True, True))
+    if compile:  # what lvs finetune runs by default: bfloat16 only where this CPU has it in hardware
+        variants.append(("channels_last_bf16_compile", True, True, True) if bf16_native() else ("channels_last_compile", False, True, True))
     for name, amp, cl, comp in variants:
         out[f"update_ms_{resolution}_{name}"] = round(_update_ms(resolution, 128, reps, amp, cl, comp), 1)
     best = out[f"update_ms_{resolution}_{variants[-1][0]}"]

@@ -256,8 +256,8 @@ class FinetuneConfig:
     """Env worker processes, each stepping its own episode while the learner updates; 0 runs the env in the learner's process."""
     scenes: list[str] = field(default_factory=list)
     """Training scene id (repeatable). Default: the train split's scenes."""
-    amp: bool = True
-    """bfloat16 autocast of the encoder on the CPU (head and loss stay float32)."""
+    amp: bool | None = None
+    """bfloat16 autocast of the encoder on the CPU (head and loss stay float32). Default: on where the CPU has bfloat16 in hardware (AMX or AVX-512 BF16), off elsewhere (emulated there: ~7x slower updates)."""
     compile: bool = True
     """torch.compile the encoder for the minibatch passes (about a minute to compile, then ~1.4x faster updates)."""
     channels_last: bool = True

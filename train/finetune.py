@@ -70,7 +70,10 @@ def run(cfg: FinetuneConfig) -> Path:
     if cfg.freeze_encoder:
         for p in net.encoder.parameters():
             p.requires_grad_(False)
-    qkw = dict(dueling=cfg.dueling, amp=cfg.amp, channels_last=cfg.channels_last,
+    from lvs.proc import bf16_native
+
+    amp = bf16_native() if cfg.amp is None else cfg.amp
+    qkw = dict(dueling=cfg.dueling, amp=amp, channels_last=cfg.channels_last,
                compile_batch=cfg.batch_size if cfg.compile else None)
     q, q_target = QNetwork(net, **qkw).to(cfg.device), QNetwork(target_net, **qkw).to(cfg.device)
     dqn.hard_update(q_target, q)

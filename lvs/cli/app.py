@@ -199,7 +199,7 @@ def finetune(
     checkpoint_every: Annotated[int, typer.Option(help=doc(FT, "checkpoint_every"))] = FT.checkpoint_every,
     scene: Annotated[Optional[list[str]], typer.Option(help=doc(FT, "scenes"))] = None,
     workers: Annotated[int, typer.Option(help=doc(FT, "workers"))] = FT.workers,
-    amp: Annotated[bool, typer.Option(help=doc(FT, "amp"))] = FT.amp,
+    amp: Annotated[Optional[bool], typer.Option("--amp/--no-amp", help=doc(FT, "amp"))] = None,
     compile: Annotated[bool, typer.Option(help=doc(FT, "compile"))] = FT.compile,
     threads: Annotated[Optional[int], typer.Option(help=doc(FT, "threads"))] = None,
     device: Annotated[str, typer.Option(help=doc(FT, "device"))] = FT.device,
