@@ -84,7 +84,7 @@ class DatagenConfig:
             if s.split != self.split:
                 raise UserError(f"scene {sid} belongs to the {s.split} split, not {self.split}")
         from lvs.env import GOALS
-        from lvs.objects import furniture
+        from lvs.objects import crop_share_problem, furniture
 
         if self.goal not in GOALS:
             raise UserError(f"unknown --goal {self.goal!r}; use view, object or mixed")
@@ -92,11 +92,8 @@ class DatagenConfig:
         if self.goal == "object" and bare:
             raise UserError(f"--goal object: scenes {', '.join(bare)} have no furniture (the nontextured family has none); "
                             "give --scene of textured scenes, or --goal mixed to give view goals there")
-        if self.crop_share is not None:
-            if not (self.goal == "mixed" and 0 <= self.crop_share <= 1):
-                raise UserError(f"--crop-share {self.crop_share} needs --goal mixed and a share from 0 to 1")
-            if self.crop_share and len(bare) == len(self.scenes):
-                raise UserError(f"--crop-share {self.crop_share}: scenes {', '.join(bare)} have no furniture; add textured scenes")
+        if why := crop_share_problem(self.goal, self.crop_share, {sid: load_scene(sid) for sid in self.scenes}, cli=True):
+            raise UserError(why)
 
     def identity(self) -> dict:
         """What defines the data: two runs with the same identity write the same episodes."""

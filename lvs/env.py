@@ -43,7 +43,7 @@ from lvs.geometry import (
     move_pose,
     step_pose,
 )
-from lvs.objects import candidates, crop_box, furniture, jitter_box, mask_outside, object_labels, reached, restrict_map, truncate_box
+from lvs.objects import candidates, crop_box, crop_share_problem, furniture, jitter_box, mask_outside, object_labels, reached, restrict_map, truncate_box
 from lvs.scenes import SPLITS, ROBOT_RADIUS, default_scene_ids, load_scene
 from lvs.sim import World
 
@@ -86,12 +86,12 @@ class ServoNavEnv(gym.Env):
             raise ValueError(f"goal='object' needs furniture, and scenes {', '.join(self.scene_ids)} have none (the nontextured "
                              "family has no furniture); use textured scenes, or goal='mixed' to give view goals there")
         self.goal_kind = goal
-        if crop_share is not None and not (goal == "mixed" and 0.0 <= crop_share <= 1.0):
-            raise ValueError(f"crop_share={crop_share!r} needs goal='mixed' and a share from 0 to 1")
+        if crop_share is not None:
+            loaded = {sid: load_scene(sid) for sid in self.scene_ids}
+            if why := crop_share_problem(goal, crop_share, loaded):
+                raise ValueError(why)
         self.crop_share = crop_share  # mixed: the share of crop goals, on furnished scenes (None: half, where there is furniture)
-        self._furnished = [sid for sid in self.scene_ids if furniture(load_scene(sid))] if crop_share is not None else []
-        if crop_share and not self._furnished:
-            raise ValueError(f"crop_share={crop_share} needs furniture, and scenes {', '.join(self.scene_ids)} have none")
+        self._furnished = [sid for sid, sc in loaded.items() if furniture(sc)] if crop_share is not None else []
         self.box_noise = float(box_noise)  # object goals: detector noise, sigma of the crop's shift and log-scale (of its size)
         self.box_part = float(box_part)  # and a partial detection: this share of the crop cut off one side
         self._object = None  # (object index, crop box) of the current episode's object goal

@@ -56,6 +56,20 @@ def furniture(scene) -> list[int]:
     return [i for i, b in enumerate(scene.boxes) if b.kind == "furniture"]
 
 
+def crop_share_problem(goal: str | None, share: float | None, scenes: dict, cli: bool = False) -> str | None:
+    """Why a mixed-goal crop share ``share`` cannot apply to ``scenes`` (id -> scene), or None: it
+    needs ``goal="mixed"``, a share from 0 to 1 and, above 0, a furnished scene. ``cli`` names the
+    command-line flags instead of the keyword arguments."""
+    if share is None:
+        return None
+    what, mixed = (f"--crop-share {share}", "--goal mixed") if cli else (f"crop_share={share!r}", "goal='mixed'")
+    if not (goal == "mixed" and 0 <= share <= 1):
+        return f"{what} needs {mixed} and a share from 0 to 1"
+    if share and not any(furniture(sc) for sc in scenes.values()):
+        return f"{what} needs furniture, and scenes {', '.join(scenes)} have none; add textured scenes"
+    return None
+
+
 def object_labels(depth: np.ndarray, pose, K: Intrinsics, scene) -> np.ndarray:
     """``H x W`` int16: the ``scene.boxes`` index of the furniture piece each pixel shows, or -1."""
     p = world_points(depth, pose, K)

@@ -157,6 +157,8 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
             k += 1
         return k / (time.perf_counter() - t0)
 
+    from lvs.proc import bf16_native
+
     q = QNetwork(build_model(ModelConfig(resolution=resolution)), dueling=True, amp=True, channels_last=True).eval()
 
     def act(arrays: dict) -> int:
@@ -183,15 +185,14 @@ def bench_finetune(resolution: int = 128, seconds: float = 4.0, reps: int = 8, c
         "bf16_native": bf16_native(),
     }
     step_med = 1.0 / c2
-    from lvs.proc import bf16_native
-
     variants = [("float32", False, False, False), ("channels_last", False, True, False), ("channels_last_bf16", True, True, False)]
     if compile:  # what lvs finetune runs by default: bfloat16 only where this CPU has it in hardware
         variants.append(("channels_last_bf16_compile", True, True, True) if bf16_native() else ("channels_last_compile", False, True, True))
     for name, amp, cl, comp in variants:
         out[f"update_ms_{resolution}_{name}"] = round(_update_ms(resolution, 128, reps, amp, cl, comp), 1)
-    best = out[f"update_ms_{resolution}_{variants[-1][0]}"]
-    out["default_variant"] = variants[-1][0]
+    default = variants[-1][0] if compile else "channels_last_bf16" if bf16_native() else "channels_last"
+    best = out[f"update_ms_{resolution}_{default}"]
+    out["default_variant"] = default
     # the env steps in a worker while the learner updates, so an update costs the larger of the two
     per_update_s = max(best / 1e3, step_med)
     out["paper_50k_updates_hours"] = round(50000 * per_update_s / 3600, 2)

@@ -300,8 +300,13 @@ class FinetuneConfig:
         check_device(self.device)
         if self.goal not in (None, "view", "object", "mixed"):
             raise UserError(f"unknown --goal {self.goal!r}; use view, object or mixed")
-        if self.crop_share is not None and not (self.goal == "mixed" and 0 <= self.crop_share <= 1):
-            raise UserError(f"--crop-share {self.crop_share} needs --goal mixed and a share from 0 to 1")
+        if self.crop_share is not None:
+            from lvs.objects import crop_share_problem
+            from lvs.scenes import default_scene_ids, load_scene
+
+            scenes = {sid: load_scene(sid) for sid in (self.scenes or default_scene_ids("train"))}
+            if why := crop_share_problem(self.goal, self.crop_share, scenes, cli=True):
+                raise UserError(why)
         if self.goal == "object":
             from lvs.objects import furniture
             from lvs.scenes import default_scene_ids, load_scene
