@@ -111,12 +111,14 @@ def _run_pool(cfg: DatagenConfig, pending: list[int], report) -> None:
 
 
 def _ray_shard_task(cfg_dict: dict, k: int, progress, token: str) -> int:
-    from lvs.backend import enter_task
+    from lvs.backend import Reporter, enter_task
 
     enter_task(token)
     _quiet_process()
     cfg = DatagenConfig(**cfg_dict)
-    write_shard(cfg, k, report=lambda *msg: progress.add.remote(msg))
+    report = Reporter(progress)
+    write_shard(cfg, k, report=report)
+    report.flush()
     return k
 
 

@@ -1,7 +1,7 @@
 """``lvs eval --backend ray``: every method's episodes cut into chunks, each chunk a Ray task with
 one CPU (retried if its worker dies). A task builds the env and the controller in its worker
-(kept for the worker's next chunk) and runs its episodes through the same ``score_episodes`` as
-the local backend. Every controller's randomness is seeded per episode, so the outcomes are the
+(kept for the worker's next chunks and, within one Ray session, for later runs on the same dataset)
+and runs its episodes through the same ``score_episodes`` as the local backend. Every controller's randomness is seeded per episode, so the outcomes are the
 same as the local run's, whatever the chunking or the number of workers."""
 
 from __future__ import annotations
@@ -17,28 +17,30 @@ CHUNKS_PER_WORKER = 2  # and at least this many tasks per method and worker
 _CACHE: dict = {}
 
 
-def _chunk_task(dataset: str, n_episodes: int | None, method: str, name: str, det: tuple[float, float], seed: int,
+def _chunk_task(dataset: str, data_id: str, method: str, name: str, det: tuple[float, float], seed: int,
                 indices: list[int], n_video: int, video_dir: str, progress, token: str):
     from eval.methods import make_controller
     from eval.runner import score_episodes
-    from lvs.backend import enter_task
+    from lvs.backend import Reporter, enter_task
     from lvs.dataset import load_episodes
     from lvs.env import ServoNavEnv
 
     enter_task(token)
     t0 = time.perf_counter()
-    key = (dataset, n_episodes)
-    if _CACHE.get("key") != key:  # one env per worker process and dataset
+    key = (dataset, data_id)  # the dataset's hash: a dataset rewritten at the same path is loaded afresh
+    if _CACHE.get("key") != key:  # one env per worker process and dataset, kept for the session's later runs
         if "env" in _CACHE:
             _CACHE["env"].close()
-        eset = load_episodes(Path(dataset), n_episodes)
+        eset = load_episodes(Path(dataset))  # all of them: the driver's indices select
         _CACHE.update(key=key, eset=eset, ctrls={},
                       env=ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps))
     eset, env = _CACHE["eset"], _CACHE["env"]
     ctrl = _CACHE["ctrls"].get((method, seed)) or make_controller(method, eset.resolution, seed)
     _CACHE["ctrls"][(method, seed)] = ctrl
+    report = Reporter(progress)
     recs, rows, video = score_episodes(env, ctrl, name, det, eset.episodes, indices, n_video, Path(video_dir),
-                                       on_episode=lambda *item: progress.add.remote(item))
+                                       on_episode=report)
+    report.flush()
     return recs, rows, video, time.perf_counter() - t0
 
 
@@ -48,6 +50,7 @@ def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) ->
     from tqdm import tqdm
 
     from lvs.backend import TASK_RETRIES, Progress, drop_token, gather, ray_session, visibility_token
+    from lvs.dataset import dataset_id
 
     size = max(cfg.video, min(CHUNK, math.ceil(n / (CHUNKS_PER_WORKER * cfg.workers))))  # the videos come from the first chunk
     chunks = [list(range(a, min(n, a + size))) for a in range(0, n, size)]
@@ -65,7 +68,8 @@ def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) ->
                 seen.add((name, i))
                 bar.update(1)
 
-        refs = [task.remote(str(cfg.dataset), cfg.episodes, method, name, det, cfg.seed, idx, cfg.video,
+        data_id = dataset_id(cfg.dataset)
+        refs = [task.remote(str(cfg.dataset), data_id, method, name, det, cfg.seed, idx, cfg.video,
                             str(video_dir), progress, token) for method, name, det in jobs for idx in chunks]
         try:
             out = gather(refs, progress, report, folder)

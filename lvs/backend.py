@@ -17,6 +17,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 import uuid
 from pathlib import Path
 
@@ -31,6 +32,7 @@ os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
 BACKENDS = ("local", "ray")
 RAY_EXTRA = "uv sync --extra ray (or pip install 'lvs[ray]')"
 CONNECT_TIMEOUT_S = 10.0
+POLL_S = 0.5  # how often the driver takes the tasks' progress (each poll costs the driver CPU the workers could use)
 TASK_RETRIES = 3  # a task whose worker process dies is run again, up to this many times
 
 
@@ -94,12 +96,32 @@ class Progress:
     def __init__(self):
         self.items = []
 
-    def add(self, item) -> None:
-        self.items.append(item)
+    def add(self, items: list) -> None:
+        self.items += items
 
     def take(self) -> list:
         items, self.items = self.items, []
         return items
+
+
+class Reporter:
+    """A task's side of :class:`Progress`: items are sent in batches, at most every ``every_s``
+    seconds (and on :meth:`flush`), so a task makes a few actor calls, not one per episode."""
+
+    def __init__(self, progress, every_s: float = 0.5):
+        self.progress, self.every_s, self.items = progress, every_s, []
+        self.last = time.monotonic()
+
+    def __call__(self, *item) -> None:
+        self.items.append(item)
+        if time.monotonic() - self.last >= self.every_s:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.items:
+            self.progress.add.remote(self.items)
+            self.items = []
+        self.last = time.monotonic()
 
 
 def gather(refs: list, progress, report, folder: Path) -> list:
@@ -117,7 +139,7 @@ def gather(refs: list, progress, report, folder: Path) -> list:
 
     try:
         while left:
-            ready, left = ray.wait(left, timeout=0.2)
+            ready, left = ray.wait(left, timeout=POLL_S)
             drain()
             ray.get(ready)
         drain()

@@ -4,6 +4,7 @@ middle of a shard, eval outcomes, and the bad inputs. CI installs the extra (LVS
 import hashlib
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -12,6 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+import lvs.backend  # noqa: F401  (sets RAY_ENABLE_UV_RUN_RUNTIME_ENV before Ray is imported, as the CLI does)
 
 ray = pytest.importorskip("ray", reason="the Ray extra is not installed (uv sync --extra ray)")
 
@@ -127,6 +130,29 @@ def test_ray_eval_gives_the_local_results(cluster, tmp_path):
     assert outs["ray"] == outs["local"]
     assert (tmp_path / "ray" / "episodes.csv").read_text() == (tmp_path / "local" / "episodes.csv").read_text()
     assert not list(tmp_path.glob(".lvs-node-check-*"))
+
+
+def test_ray_eval_workers_reload_a_dataset_rewritten_at_the_same_path(cluster, tmp_path):
+    """Workers keep a dataset's env between runs of one Ray session; a dataset regenerated at the
+    same path (other episodes) must be read afresh, not scored from the kept one."""
+    from eval.runner import EvalConfig, run
+
+    ds = tmp_path / "test"
+    ray.init(address=cluster, log_to_driver=False)
+    try:
+        for seed in (1, 2):
+            shutil.rmtree(ds, ignore_errors=True)
+            r = lvs("datagen", "--out", ds, "--split", "test", "--episodes", 4, "--seed", seed, "--resolution", RES)
+            assert r.returncode == 0, r.stderr[-2000:]
+            for backend in ("local", "ray"):
+                run(EvalConfig(dataset=ds, out=tmp_path / f"{backend}{seed}", methods=["oracle", "ibvs"], backend=backend,
+                               ray_address=cluster, workers=2) if backend == "ray" else
+                    EvalConfig(dataset=ds, out=tmp_path / f"{backend}{seed}", methods=["oracle", "ibvs"]))
+            rows = {b: (tmp_path / f"{b}{seed}" / "episodes.csv").read_text() for b in ("local", "ray")}
+            assert rows["ray"] == rows["local"]
+        assert (tmp_path / "local1" / "episodes.csv").read_text() != (tmp_path / "local2" / "episodes.csv").read_text()
+    finally:
+        ray.shutdown()
 
 
 def _one_line_exit_2(r) -> str:

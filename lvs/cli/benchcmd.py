@@ -15,6 +15,12 @@ def benchmark(
         int, typer.Option(help="Episodes of the one-worker datagen run (twice as many with 2 workers); 0 skips it.")
     ] = 16,
     out: Annotated[Optional[Path], typer.Option(help="Also write the JSON to this file.")] = None,
+    eval_episodes: Annotated[
+        int, typer.Option(help="--backend ray: test episodes of the 10-method eval table (300 is the test split's size).")
+    ] = 60,
+    eval_dataset: Annotated[
+        Optional[Path], typer.Option(help="--backend ray: the eval table's test dataset (default: one generated here).")
+    ] = None,
     backend: Annotated[str, typer.Option(help="local: the figures above. ray: only the backends' scaling (needs the extra): datagen frames/s of the local pool beside Ray with 1 and 2 workers, and a 10-method eval table in one process beside Ray with 2 workers.")] = "local",
 ) -> None:
     from lvs.bench import bench_env, bench_world
@@ -25,7 +31,17 @@ def benchmark(
         from lvs.backend import check_backend
 
         check_backend("ray", None)
-        res = {"ray_datagen": bench_datagen_backends(episodes=datagen_episodes or 16), "ray_eval": bench_eval_backends()}
+        from lvs.errors import UserError
+
+        if eval_episodes < 1:
+            raise UserError(f"--eval-episodes must be positive, got {eval_episodes}")
+        if eval_dataset is not None:
+            from lvs.dataset import load_episodes
+
+            if len(load_episodes(eval_dataset, what="--eval-dataset").episodes) < eval_episodes:  # before any work
+                raise UserError(f"--eval-dataset {eval_dataset} has fewer than {eval_episodes} episodes; lower --eval-episodes")
+        res = {"ray_datagen": bench_datagen_backends(episodes=datagen_episodes) if datagen_episodes else None,
+               "ray_eval": bench_eval_backends(episodes=eval_episodes, dataset=eval_dataset)}
         typer.echo(json.dumps(res, indent=2))
         if out is not None:
             out.write_text(json.dumps(res, indent=2) + "\n")
