@@ -132,10 +132,12 @@ class CorrespondenceSource:
     mirror: bool = False  # test-time augmentation: average the outputs on the input and its mirror image
     corr_run: str | None = None  # the estimator run of estimate == "corr"
     valid: float = 0.5  # estimate == "corr": the co-visibility probability above which a pixel is valid
+    hold: bool = False  # a map with no valid pixel is replaced by the episode's last map that had one
 
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
         self._estimator = None
+        self._held: np.ndarray | None = None
 
     @classmethod
     def for_model(cls, cfg) -> "CorrespondenceSource":
@@ -151,6 +153,7 @@ class CorrespondenceSource:
 
     def reset(self) -> None:
         """A new episode (a new goal image)."""
+        self._held = None
         if self._sift is not None:
             self._sift.reset_goal()
 
@@ -175,12 +178,14 @@ class CorrespondenceSource:
                     read_config(Path(src.corr_run), "@corr:")  # a run that is not an estimator fails here
                 elif o == "mirror":
                     src.mirror = True
+                elif o == "hold":
+                    src.hold = True
                 elif o.startswith("valid") and 0 < float(o[5:]) < 1:
                     src.valid = float(o[5:])
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1) or @mirror") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold or @mirror") from None
         return src
 
     @property
@@ -196,6 +201,8 @@ class CorrespondenceSource:
             parts.append("mirror")
         if self.valid != 0.5:
             parts.append(f"valid{self.valid:g}")
+        if self.hold:
+            parts.append("hold")
         return "@".join(parts)
 
     def apply(self, obs: dict, rng: np.random.Generator | None) -> np.ndarray:
@@ -218,4 +225,9 @@ class CorrespondenceSource:
             cmap = drop_coverage(cmap, self.coverage, rng)
         if self.smooth > 1:
             cmap = smooth(cmap, self.smooth)
+        if self.hold:  # a target memory: when the target leaves the view, act on where it was last seen
+            if np.asarray(cmap[..., 2]).any():
+                self._held = cmap
+            elif self._held is not None:
+                cmap = self._held
         return cmap

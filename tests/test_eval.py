@@ -317,6 +317,45 @@ def test_suite_table2_labels_finetune_runs_by_their_reward(eval_dataset, tiny_da
         EvalConfig(dataset=eval_dataset, out=tmp_path / "y", suite="table2", methods=[str(init)])
 
 
+def test_hold_acts_on_the_last_map_that_saw_the_target(tmp_path):
+    """With @hold a map with no valid pixel (the target left the view) is replaced by the episode's
+    last map that had one; a new episode forgets it, and maps with valid pixels pass unchanged."""
+    import torch
+
+    from lvs.env import ServoNavEnv
+    from lvs.sources import CorrespondenceSource
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64, coords=True, head_hidden=16)).eval(), tmp_path / "m")
+    env = ServoNavEnv(resolution=64)
+    obs, _ = env.reset(seed=1)
+    env.close()
+    assert obs["correspondence"][..., 2].any()
+    empty = dict(obs, correspondence=np.zeros_like(obs["correspondence"]))
+    episode = type("E", (), {"start_pose": (0.0, 0.0, 0.0)})()
+    held = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["hold"]))
+    plain = PolicyController.from_run(tmp_path / "m")
+    assert held.name == "m@hold"
+    for pol in (held, plain):
+        pol.reset(episode)
+    values = {}
+    for key, o in (("seen", obs), ("lost", empty)):
+        held.act(o, {})
+        values[key] = held.explain()
+        plain.act(o, {})
+        values["plain-" + key] = plain.explain()
+    np.testing.assert_array_equal(values["seen"].correspondence, obs["correspondence"])
+    np.testing.assert_array_equal(values["lost"].correspondence, obs["correspondence"])
+    np.testing.assert_allclose(values["lost"].values, values["seen"].values)
+    np.testing.assert_allclose(values["seen"].values, values["plain-seen"].values)
+    assert not values["plain-lost"].correspondence[..., 2].any()  # without @hold the policy sees the empty map
+    held.reset(episode)  # a new episode starts without a memory
+    held.act(empty, {})
+    assert not held.explain().correspondence[..., 2].any()
+
+
 def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
     """With @mirror the policy averages its outputs on the map and on the mirrored map, so on the
     mirrored observation it must output the same values in reverse action order (a -> 6 - a)."""

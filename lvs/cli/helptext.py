@@ -10,7 +10,7 @@ METHOD_HELP = (
     "action), @gainG, @stopPX2 (stop below this mean squared feature error, px^2 at 256x256), @marginPX "
     "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
-    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), @validP (with @corr: pixels valid above co-visibility probability P, 0.5 by default), and @mirror (test-time mirror augmentation) "
+    "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), @validP (with @corr: pixels valid above co-visibility probability P, 0.5 by default), @hold (a map with no valid pixel, the target out of view, is replaced by the episode's last map that had one) and @mirror (test-time mirror augmentation) "
     "(e.g. runs/pretrain-lvs@smooth5@sigma8). Any method may end in @boxS: on object-goal episodes its crop comes "
     "from a noisy detector (the box shifted and rescaled with sigma S of its size; e.g. ibvs@box0.1), and in @partP: "
     "a partial detection, the share P of the crop cut off one side (e.g. RUN@part0.25)."
