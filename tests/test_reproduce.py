@@ -81,6 +81,8 @@ def test_reproduce_waits_for_a_step_it_needs_that_another_process_is_running(tmp
     assert needs["pretrain-lvs-s1"] == ["datagen-train", "datagen-val"]
     assert needs["finetune-progress-pose-s2"] == ["datagen-val", "pretrain-lvs-s2"]
     assert "pretrain-corr" in needs["eval-rgb"] and "finetune-lvs-s0" in needs["eval-table2"]
+    assert needs["finetune-lvs-mixed50-ch-s1"] == ["datagen-val-mixed50", "pretrain-lvs-mixed50-ch-s1"]
+    assert {f"finetune-lvs-mixed50-ch-s{k}" for k in range(3)} <= set(needs["eval-objects-ch"])
     out = tmp_path / "rep"
     (out / ".steps").mkdir(parents=True)
     held = open(out / ".steps" / "datagen-train.lock", "w")  # another process is making the train split

@@ -56,7 +56,7 @@ class Scale:
 
 
 SCALES = {
-    # the README's tables: about 7 hours on the 2-core machine (see the README)
+    # the README's tables: about 14 hours on the 2-core machine, every block included (see the README)
     "paper": Scale(train=800, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=800, finetune_steps=6000),
     # one session (about 2 hours, estimated): 200 train episodes, 400-step baselines, 2,000-update finetunes, no Table II reward runs, no noise figure, no images-only block
     "session": Scale(train=200, val=60, test=300, resolution=128, pretrain_steps=1500, baseline_steps=400,
@@ -137,7 +137,24 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append(("eval-objects-detector", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-detector", "--suite",
                                                 "detector", "--method", "ibvs", *m(mixed)]))
         steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
-        objects = [ft("lvs-mixed", k) for k in s.seeds]
+        # the crop-heavy, wider recipe (README "A wider network"): crops in half of the episodes, --coords --head-hidden 256
+        for k, split, n, sd in (("train-mixed50", "train", 3 * s.train // 2, 3), ("val-mixed50", "val", 10 * s.val // 3, 0)):
+            ds[k] = d / f"{k}-{s.resolution}"
+            steps.append((f"datagen-{k}", ["datagen", "--out", ds[k], "--split", split, "--goal", "mixed", "--crop-share", 0.5,
+                                           "--episodes", n, "--seed", sd, "--workers", workers, "--resolution", s.resolution]))
+        for seed in s.seeds:
+            steps.append((f"pretrain-lvs-mixed50-ch-s{seed}", ["pretrain", "--dataset", ds["train-mixed50"], "--val", ds["val-mixed50"],
+                                                                "--model", "lvs", "--coords", "--head-hidden", 256, "--out",
+                                                                pre("lvs-mixed50-ch", seed), "--steps", s.pretrain_steps, "--seed", seed,
+                                                                "--eval-every", max(s.pretrain_steps // 15, 1)]))
+            steps.append((f"finetune-lvs-mixed50-ch-s{seed}", ["finetune", "--init", pre("lvs-mixed50-ch", seed), "--goal", "mixed",
+                                                                "--crop-share", 0.5, "--out", ft("lvs-mixed50-ch", seed), "--val",
+                                                                ds["val-mixed50"], "--steps", s.finetune_steps, "--seed", seed, "--eval-every",
+                                                                s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+        wide = [ft("lvs-mixed50-ch", k) / "best" for k in s.seeds]
+        steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide)]))
+        steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide)]))
+        objects = [ft("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed50-ch", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
@@ -156,10 +173,10 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
                               *(("rgb",) if s.corr_steps else ()))]
     if s.objects:
-        evals.append(ev / "objects-view")
+        evals += [ev / "objects-view", ev / "objects-ch-view"]
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
-        steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-detector",
+        steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-ch", ev / "objects-detector",
                                          *((ev / "objects-rgb",) if s.corr_steps else ()), *objects,
                                          "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
