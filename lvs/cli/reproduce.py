@@ -78,17 +78,26 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                            "--workers", workers, "--resolution", s.resolution]))
     pre = lambda model, seed: r / f"pretrain-{model}-s{seed}"
     ft = lambda tag, seed: r / f"finetune-{tag}-s{seed}"
+
+    def pretrain(tag: str, seed: int, model: str, train: Path, val: Path, n: int, *opt) -> None:
+        """The step pretrain-TAG-sSEED: ``model`` on ``train``, chosen on ``val``."""
+        steps.append((f"pretrain-{tag}-s{seed}", ["pretrain", "--dataset", train, "--val", val, "--model", model, *opt,
+                                                  "--out", pre(tag, seed), "--steps", n, "--seed", seed, "--eval-every", max(n // 15, 1)]))
+
+    def finetune(tag: str, seed: int, init: str, val: Path, *opt, tail: list | tuple = ()) -> None:
+        """The step finetune-TAG-sSEED: from pretrain-INIT-sSEED, chosen on ``val``, checkpointed at every val evaluation
+        (``opt`` after --init, ``tail`` after the common options)."""
+        steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", pre(init, seed), *opt, "--out", ft(tag, seed), "--val", val,
+                                                  "--steps", s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
+                                                  "--checkpoint-every", s.eval_every, *tail, *s.extra]))
+
     for model, n in (("lvs", s.pretrain_steps), *((b, s.baseline_steps) for b in s.baselines)):
         for seed in s.seeds:
-            steps.append((f"pretrain-{model}-s{seed}", ["pretrain", "--dataset", ds["train"], "--val", ds["val"], "--model", model,
-                                                        "--out", pre(model, seed), "--steps", n, "--seed", seed,
-                                                        "--eval-every", max(n // 15, 1)]))
+            pretrain(model, seed, model, ds["train"], ds["val"], n)
     for tag, reward, distance in (("lvs", None, None), *((f"{rw}-{dist}", rw, dist) for rw, dist in s.rewards)):
         for seed in s.seeds:
-            opt = ["--reward", reward, "--distance", distance, "--success-bonus", 0, "--oracle-margin", 0] if reward else []
-            steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", pre("lvs", seed), "--out", ft(tag, seed), "--val", ds["val"],
-                                                      "--steps", s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
-                                                      "--checkpoint-every", s.eval_every, *opt, *s.extra]))
+            finetune(tag, seed, "lvs", ds["val"],
+                     tail=(["--reward", reward, "--distance", distance, "--success-bonus", 0, "--oracle-margin", 0] if reward else []))
     ev = out / "eval"
     m = lambda paths: [x for p in paths for x in ("--method", p)]
     rgb: list = []  # images only: the estimator, the policy trained on its maps, and the table
@@ -99,12 +108,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                         "--checkpoint-every", max(s.corr_steps // 16, 1)]))
         steps.append(("eval-corr", ["eval", "--suite", "corr", "--dataset", ds["test"], "--out", ev / "corr", "--method", f"corr:{corr}"]))
         for seed in s.seeds:
-            steps.append((f"pretrain-lvs-rgb-s{seed}", ["pretrain", "--dataset", ds["train"], "--val", ds["val"], "--model", "lvs",
-                                                        "--corr", corr, "--out", pre("lvs-rgb", seed), "--steps", s.pretrain_steps,
-                                                        "--seed", seed, "--eval-every", max(s.pretrain_steps // 15, 1)]))
-            steps.append((f"finetune-lvs-rgb-s{seed}", ["finetune", "--init", pre("lvs-rgb", seed), "--out", ft("lvs-rgb", seed), "--val",
-                                                        ds["val"], "--steps", s.finetune_steps, "--seed", seed, "--eval-every",
-                                                        s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+            pretrain("lvs-rgb", seed, "lvs", ds["train"], ds["val"], s.pretrain_steps, "--corr", corr)
+            finetune("lvs-rgb", seed, "lvs-rgb", ds["val"])
         rgb = [ft("lvs-rgb", k) for k in s.seeds] + [pre("lvs-rgb", k) for k in s.seeds]
         steps.append(("eval-rgb", ["eval", "--dataset", ds["test"], "--out", ev / "rgb", "--video", 2,
                                    *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
@@ -122,10 +127,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append(("datagen-test-object", ["datagen", "--out", ds["test-object"], "--split", "test", "--goal", "object", *textured,
                                               "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
         for seed in s.seeds:  # the view policy's own pretrain, finetuned on mixed goals: only the goals differ
-            steps.append((f"finetune-lvs-mixed-s{seed}", ["finetune", "--init", pre("lvs", seed), "--goal", "mixed", "--out",
-                                                          ft("lvs-mixed", seed), "--val", ds["val-mixed"], "--steps", s.finetune_steps,
-                                                          "--seed", seed, "--eval-every", s.eval_every, "--checkpoint-every",
-                                                          s.eval_every, *s.extra]))
+            finetune("lvs-mixed", seed, "lvs", ds["val-mixed"], "--goal", "mixed")
         mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
         view = [ft("lvs", k) / "best" for k in s.seeds]
         steps.append(("eval-objects", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects", "--video", 2, "--method", "oracle",
@@ -143,14 +145,9 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
             steps.append((f"datagen-{k}", ["datagen", "--out", ds[k], "--split", split, "--goal", "mixed", "--crop-share", 0.5,
                                            "--episodes", n, "--seed", sd, "--workers", workers, "--resolution", s.resolution]))
         for seed in s.seeds:
-            steps.append((f"pretrain-lvs-mixed50-ch-s{seed}", ["pretrain", "--dataset", ds["train-mixed50"], "--val", ds["val-mixed50"],
-                                                                "--model", "lvs", "--coords", "--head-hidden", 256, "--out",
-                                                                pre("lvs-mixed50-ch", seed), "--steps", s.pretrain_steps, "--seed", seed,
-                                                                "--eval-every", max(s.pretrain_steps // 15, 1)]))
-            steps.append((f"finetune-lvs-mixed50-ch-s{seed}", ["finetune", "--init", pre("lvs-mixed50-ch", seed), "--goal", "mixed",
-                                                                "--crop-share", 0.5, "--out", ft("lvs-mixed50-ch", seed), "--val",
-                                                                ds["val-mixed50"], "--steps", s.finetune_steps, "--seed", seed, "--eval-every",
-                                                                s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+            pretrain("lvs-mixed50-ch", seed, "lvs", ds["train-mixed50"], ds["val-mixed50"], s.pretrain_steps,
+                     "--coords", "--head-hidden", 256)
+            finetune("lvs-mixed50-ch", seed, "lvs-mixed50-ch", ds["val-mixed50"], "--goal", "mixed", "--crop-share", 0.5)
         wide = [ft("lvs-mixed50-ch", k) / "best" for k in s.seeds]
         steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide)]))
         steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide)]))
