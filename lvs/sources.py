@@ -133,6 +133,8 @@ class CorrespondenceSource:
     corr_run: str | None = None  # the estimator run of estimate == "corr"
     valid: float = 0.5  # estimate == "corr": the co-visibility probability above which a pixel is valid
     hold: bool = False  # a map with no valid pixel is replaced by the episode's last map that had one
+    unloop: bool = False  # on a revisited view the policy takes its best action not yet taken there (train.policy.LoopBreaker)
+    eps: float = 0.0  # the policy takes a random action with this probability (seeded per episode): it breaks limit cycles
 
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
@@ -180,12 +182,16 @@ class CorrespondenceSource:
                     src.mirror = True
                 elif o == "hold":
                     src.hold = True
+                elif o == "unloop":
+                    src.unloop = True
                 elif o.startswith("valid") and 0 < float(o[5:]) < 1:
                     src.valid = float(o[5:])
+                elif o.startswith("eps") and 0 < float(o[3:]) < 1:
+                    src.eps = float(o[3:])
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold or @mirror") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @mirror, @unloop or @epsP (0 < P < 1)") from None
         return src
 
     @property
@@ -203,6 +209,10 @@ class CorrespondenceSource:
             parts.append(f"valid{self.valid:g}")
         if self.hold:
             parts.append("hold")
+        if self.unloop:
+            parts.append("unloop")
+        if self.eps:
+            parts.append(f"eps{self.eps:g}")
         return "@".join(parts)
 
     def apply(self, obs: dict, rng: np.random.Generator | None) -> np.ndarray:

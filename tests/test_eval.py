@@ -356,6 +356,77 @@ def test_hold_acts_on_the_last_map_that_saw_the_target(tmp_path):
     assert not held.explain().correspondence[..., 2].any()
 
 
+def test_eps_takes_a_random_action_at_that_rate_the_same_on_every_run(tmp_path):
+    """With @epsP the policy takes a uniformly random action with probability P instead of its
+    argmax (which breaks a memory-less policy's limit cycles); the draws are seeded by the episode,
+    so a rerun takes the same actions, and the values it reports are the network's own."""
+    import torch
+
+    from lvs.env import ServoNavEnv
+    from lvs.errors import UserError
+    from lvs.sources import CorrespondenceSource
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)).eval(), tmp_path / "m")
+    env = ServoNavEnv(resolution=64)
+    obs, _ = env.reset(seed=1)
+    env.close()
+    episode = type("E", (), {"start_pose": (1.0, 2.0, 0.5)})()
+    plain = PolicyController.from_run(tmp_path / "m")
+    plain.reset(episode)
+    greedy = plain.act(obs, {})
+    pol = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["eps0.3"]))
+    assert pol.name == "m@eps0.3"
+    runs = []
+    for _ in range(2):
+        pol.reset(episode)
+        runs.append([pol.act(obs, {}) for _ in range(400)])
+        np.testing.assert_allclose(pol.explain().values, plain.explain().values)
+    assert runs[0] == runs[1]  # seeded by the episode
+    other = np.array(runs[0]) != greedy
+    # a random action differs from the argmax with probability 0.3 * 6/7 = 0.257
+    assert 0.18 < other.mean() < 0.34, other.mean()
+    assert set(runs[0]) == set(range(7))
+    with pytest.raises(UserError):
+        CorrespondenceSource.parse(["eps1.5"])
+
+
+def test_unloop_takes_the_next_best_action_where_a_view_repeats(tmp_path):
+    """With @unloop a policy that sees a view (and map) it saw before in the episode takes its
+    best-valued action not yet taken there - so a greedy policy cannot go round the same loop - and
+    its argmax wherever the view is new; a new episode forgets the views."""
+    import torch
+
+    from lvs.env import ServoNavEnv
+    from lvs.sources import CorrespondenceSource
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)).eval(), tmp_path / "m")
+    env = ServoNavEnv(resolution=64)
+    a, _ = env.reset(seed=1)
+    b, *_ = env.step(3)  # one step on: another view
+    env.close()
+    episode = type("E", (), {"start_pose": (1.0, 2.0, 0.5)})()
+    pol = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["unloop"]))
+    assert pol.name == "m@unloop"
+    pol.reset(episode)
+    first = pol.act(a, {})
+    order = [int(x) for x in np.argsort(-pol.explain().values, kind="stable")]
+    assert first == order[0]
+    b_first = pol.act(b, {})
+    assert b_first == int(np.argmax(pol.explain().values))  # a new view: the argmax
+    again = [pol.act(dict(a), {}) for _ in range(6)]  # the same view, five more times
+    assert again == order[1:]  # each revisit: the best action not yet taken there
+    assert pol.act(a, {}) in range(7)  # all tried: a random one
+    assert pol.act(b, {}) != b_first  # b is a revisit too
+    pol.reset(episode)
+    assert pol.act(a, {}) == order[0]  # a new episode: no memory
+
+
 def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
     """With @mirror the policy averages its outputs on the map and on the mirrored map, so on the
     mirrored observation it must output the same values in reverse action order (a -> 6 - a)."""

@@ -14,6 +14,44 @@ from lvs.controllers import Explanation
 from lvs.sources import CorrespondenceSource
 
 
+def view_signature(rgb: np.ndarray, cmap: np.ndarray | None) -> np.ndarray:
+    """What a revisit is judged on (``@unloop``): the view as 16 x 16 mean grey levels and, for a
+    policy that reads one, its map pooled the same way (offsets in px, the valid share in percent)."""
+    import cv2
+
+    parts = [cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (16, 16), interpolation=cv2.INTER_AREA).ravel()]
+    if cmap is not None:
+        m = np.asarray(cmap, np.float32) * np.array([1.0, 1.0, 100.0], np.float32)
+        parts.append(cv2.resize(m, (16, 16), interpolation=cv2.INTER_AREA).ravel())
+    return np.concatenate(parts)
+
+
+class LoopBreaker:
+    """``@unloop``: a memory-less greedy policy in a deterministic world repeats its whole path once
+    it sees a view (and map) it saw before: the same few steps, round and round until the time is
+    up. On such a revisit (every signature entry within ``tol`` of an earlier step's) this takes the
+    best-valued action not yet taken there, and a random one once all were tried; anywhere else the
+    argmax. Only the robot's own views are used (no pose)."""
+
+    def __init__(self, tol: float = 1.0):
+        self.tol = tol
+        self._seen: list = []  # (signature, actions taken there)
+
+    def reset(self) -> None:
+        self._seen = []
+
+    def choose(self, signature: np.ndarray, values: np.ndarray, rng: np.random.Generator) -> int:
+        for sig, tried in self._seen:
+            if np.abs(sig - signature).max() < self.tol:  # a revisit
+                left = [int(a) for a in np.argsort(-values, kind="stable") if int(a) not in tried]
+                a = left[0] if left else int(rng.integers(len(values)))
+                tried.add(a)
+                return a
+        a = int(np.argmax(values))
+        self._seen.append((signature, {a}))
+        return a
+
+
 class PolicyController:
     def __init__(self, net, source: CorrespondenceSource | None = None, seed: int = 0, device: str = "cpu",
                  name: str = "policy"):
@@ -23,6 +61,7 @@ class PolicyController:
         self._values = np.zeros(self.cfg.num_actions, dtype=np.float32)
         self._cmap = None
         self._prev = None
+        self._loops = LoopBreaker()
 
     @classmethod
     def from_run(cls, run_dir: Path, source: CorrespondenceSource | None = None, seed: int = 0,
@@ -45,6 +84,7 @@ class PolicyController:
 
     def reset(self, episode) -> None:
         self._prev = None
+        self._loops.reset()
         self.source.reset()
         self.rng = np.random.default_rng([self.seed, *[int(abs(x) * 1000) for x in episode.start_pose]])
 
@@ -60,6 +100,10 @@ class PolicyController:
         with torch.no_grad():
             out = mirror_average(self.net, views, self.cfg) if self.source.mirror else self.net(*views)
         self._values = out[0].float().cpu().numpy().astype(np.float32)
+        if self.source.eps and self.rng.random() < self.source.eps:  # @epsP: a random action now and then
+            return int(self.rng.integers(len(self._values)))
+        if self.source.unloop:
+            return self._loops.choose(view_signature(observation["rgb"], self._cmap), self._values, self.rng)
         return int(np.argmax(self._values))
 
     def explain(self) -> Explanation:
