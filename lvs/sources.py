@@ -133,7 +133,7 @@ class CorrespondenceSource:
     corr_run: str | None = None  # the estimator run of estimate == "corr"
     valid: float = 0.5  # estimate == "corr": the co-visibility probability above which a pixel is valid
     hold: bool = False  # a map with no valid pixel is replaced by the episode's last map that had one
-    unloop: bool = False  # on a revisited view the policy takes its best action not yet taken there (train.policy.LoopBreaker)
+    unloop: float = 0.0  # > 0: on a view within this tolerance of an earlier one the policy takes its best action not yet taken there (train.policy.LoopBreaker)
     eps: float = 0.0  # the policy takes a random action with this probability (seeded per episode): it breaks limit cycles
 
     def __post_init__(self):
@@ -182,8 +182,8 @@ class CorrespondenceSource:
                     src.mirror = True
                 elif o == "hold":
                     src.hold = True
-                elif o == "unloop":
-                    src.unloop = True
+                elif o.startswith("unloop") and float(o[6:] or 1) > 0:
+                    src.unloop = float(o[6:] or 1)
                 elif o.startswith("valid") and 0 < float(o[5:]) < 1:
                     src.valid = float(o[5:])
                 elif o.startswith("eps") and 0 < float(o[3:]) < 1:
@@ -191,7 +191,7 @@ class CorrespondenceSource:
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @mirror, @unloop or @epsP (0 < P < 1)") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @mirror, @unloop[T] (T > 0) or @epsP (0 < P < 1)") from None
         return src
 
     @property
@@ -210,7 +210,7 @@ class CorrespondenceSource:
         if self.hold:
             parts.append("hold")
         if self.unloop:
-            parts.append("unloop")
+            parts.append("unloop" if self.unloop == 1 else f"unloop{self.unloop:g}")
         if self.eps:
             parts.append(f"eps{self.eps:g}")
         return "@".join(parts)

@@ -400,6 +400,7 @@ def test_unloop_takes_the_next_best_action_where_a_view_repeats(tmp_path):
     import torch
 
     from lvs.env import ServoNavEnv
+    from lvs.errors import UserError
     from lvs.sources import CorrespondenceSource
     from train.models import ModelConfig, build_model, save_model
     from train.policy import PolicyController
@@ -425,6 +426,10 @@ def test_unloop_takes_the_next_best_action_where_a_view_repeats(tmp_path):
     assert pol.act(b, {}) != b_first  # b is a revisit too
     pol.reset(episode)
     assert pol.act(a, {}) == order[0]  # a new episode: no memory
+    wide = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["unloop8"]))
+    assert (wide.name, wide._loops.tol) == ("m@unloop8", 8.0)  # @unloopT: revisits within T
+    with pytest.raises(UserError):
+        CorrespondenceSource.parse(["unloop-1"])
 
 
 def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):

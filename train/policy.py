@@ -61,7 +61,7 @@ class PolicyController:
         self._values = np.zeros(self.cfg.num_actions, dtype=np.float32)
         self._cmap = None
         self._prev = None
-        self._loops = LoopBreaker()
+        self._loops = LoopBreaker(self.source.unloop or 1.0)
 
     @classmethod
     def from_run(cls, run_dir: Path, source: CorrespondenceSource | None = None, seed: int = 0,
