@@ -149,8 +149,12 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                      "--coords", "--head-hidden", 256)
             finetune("lvs-mixed50-ch", seed, "lvs-mixed50-ch", ds["val-mixed50"], "--goal", "mixed", "--crop-share", 0.5)
         wide = [ft("lvs-mixed50-ch", k) / "best" for k in s.seeds]
-        steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide)]))
-        steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide)]))
+        loops = [f"{p}@unloop" for p in wide]  # the test-time option chosen on val (eval-objects-ch-val)
+        steps.append(("eval-objects-ch-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-val", *m(wide), *m(loops),
+                                              *m(f"{p}@eps0.05" for p in wide)]))
+        steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide),
+                                          *m(loops)]))
+        steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide), *m(loops)]))
         objects = [ft("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed50-ch", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
