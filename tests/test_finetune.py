@@ -167,19 +167,22 @@ def _short_finetune(init, out, *extra):
                 *extra)
 
 
-def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets, tiny_val, tmp_path):
-    """The Q-network reads the policy's own features: a --coords run's encoder gets its 5 channels."""
+@pytest.mark.parametrize("option", ["coords", "memory"])
+def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets, tiny_val, tmp_path, option):
+    """The Q-network reads the policy's own features: a --coords run's encoder gets its 5 channels,
+    a --memory run's its 8 (the held map stacked, kept per env worker and stored in the replay)."""
     from train.configs import ModelConfig
     from train.pretrain import PretrainConfig, run as pretrain
 
     train, test = tiny_datasets
-    init = pretrain(PretrainConfig(dataset=train, model=ModelConfig(coords=True, head_hidden=16), out=tmp_path / "pre",
-                                   steps=4, batch_size=8, checkpoint_every=4))
+    init = pretrain(PretrainConfig(dataset=train, model=ModelConfig(coords=True, head_hidden=16, memory=option == "memory" or None),
+                                   out=tmp_path / "pre", steps=4, batch_size=8, checkpoint_every=4))
     out = tmp_path / "ft"
     r = _short_finetune(init, out, "--val", tiny_val, "--eval-every", "8")
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((out / "checkpoints" / "update-0000008" / "state.json").read_text())["updates"] == 8
-    assert json.loads((out / "config.json").read_text())["model"]["coords"] is True
+    model = json.loads((out / "config.json").read_text())["model"]
+    assert model["coords"] is True and bool(model["memory"]) == (option == "memory")
     res = tmp_path / "res"
     r = _lvs("eval", "--dataset", test, "--out", res, "--method", out)
     assert r.returncode == 0, r.stderr[-2000:]

@@ -21,7 +21,8 @@ def test_perception_gives_16x16_map(res, pools):
     assert p.net(torch.zeros(2, 3, res, res)).shape == (2, 1, MAP_SIZE, MAP_SIZE)
 
 
-@pytest.mark.parametrize("name,extra", [(n, {}) for n in MODEL_NAMES] + [("lvs", {"coords": True, "head_hidden": 64, "head_dropout": 0.2})])
+@pytest.mark.parametrize("name,extra", [(n, {}) for n in MODEL_NAMES] + [("lvs", {"coords": True, "head_hidden": 64, "head_dropout": 0.2}),
+                                                                          ("lvs", {"memory": True, "coords": True})])
 def test_overfits_a_fixed_batch_and_reloads_bit_identical(tiny_datasets, tmp_path, name, extra):
     train, _ = tiny_datasets
     data = TrainData.load(train)
@@ -153,3 +154,35 @@ def test_a_run_written_before_an_option_existed_still_resumes(tmp_path):
         prepare_run_dir(run, "k", {"lr": 0.2, "model": {"name": "lvs"}}, "pretrain")
     with pytest.raises(UserError, match="--model"):
         prepare_run_dir(run, "k", {"lr": 0.1, "model": {"name": "lvs", "corr": "runs/corr"}}, "pretrain")
+
+
+def test_memory_input_offline_is_what_the_policy_holds_online(tiny_datasets):
+    """--memory's held map: for every frame of the real training data, the last earlier frame of
+    its episode whose map saw the target (zeros before one did), exactly what ``HeldMap`` gives when
+    the episode's maps arrive one step at a time - including across a frame whose map is empty."""
+    import numpy as np
+
+    from train.inputs import HeldMap, mirror
+
+    train, _ = tiny_datasets
+    data = TrainData.load(train)
+    ep0 = np.nonzero(data.episode == data.episode[0])[0]
+    assert len(ep0) >= 3
+    data.corr[ep0[1]] = 0  # the target leaves the view for one step
+    cfg = ModelConfig(name="lvs", resolution=data.resolution, memory=True)
+    assert cfg.inputs == ("correspondence", "held_correspondence") and cfg.in_channels == 6
+    idx = np.arange(len(data))
+    x = model_inputs(data, idx, cfg)[0]
+    assert x.shape[1] == 6
+    held = HeldMap()
+    for i in idx:
+        if i == 0 or data.episode[i] != data.episode[i - 1]:
+            held.reset()
+        want = held.step(data.corr[i])
+        np.testing.assert_allclose(x[i, 3:5].numpy(), want[..., :2].transpose(2, 0, 1) / data.resolution, rtol=1e-3, atol=1e-6)
+        np.testing.assert_array_equal(x[i, 5].numpy(), want[..., 2])
+    assert not x[ep0[0], 3:].any()  # an episode's first frame holds nothing
+    assert torch.equal(x[ep0[2], 3:], x[ep0[0], :3])  # across the empty map: the frame before it
+    m, _ = mirror([x[:4]], torch.zeros(4, dtype=torch.long), np.ones(4, bool), cfg)
+    assert torch.equal(m[0][:, [0, 3]], -x[:4, [0, 3]].flip(3))  # du of both maps negated
+    assert torch.equal(m[0][:, [1, 2, 4, 5]], x[:4, [1, 2, 4, 5]].flip(3))

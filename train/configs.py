@@ -52,6 +52,8 @@ class ModelConfig:
     """lvs: averaging-filter size applied to the correspondence map (0 = off)."""
     coords: bool = False
     """lvs: append two pixel-coordinate channels to the map (CoordConv; beyond the paper)."""
+    memory: bool | None = None  # None (off) rather than False: runs written before it existed keep their identity
+    """lvs: also read the last earlier map of the episode that saw the target (zeros before one did), stacked as more channels: where the target was when it leaves the view, and how the view moved (beyond the paper)."""
     head_hidden: int = 0
     """Hidden ReLU layer of this width in the action module (0 = the paper's single linear layer)."""
     head_dropout: float = 0.0
@@ -74,6 +76,8 @@ class ModelConfig:
             raise UserError("--head-dropout needs a hidden layer: add --head-hidden N")
         if self.coords and self.name != "lvs":
             raise UserError("--coords applies to --model lvs only")
+        if self.memory and self.name != "lvs":
+            raise UserError("--memory applies to --model lvs only")
         if self.smooth < 0:
             raise UserError(f"--smooth must be 0 (off) or a filter size, got {self.smooth}")
         if self.corr and self.name != "lvs":
@@ -83,14 +87,19 @@ class ModelConfig:
     def in_channels(self) -> int:
         """Channels of one encoder input."""
         if self.name == "lvs":
-            return (3 if self.use_valid_mask else 2) + (2 if self.coords else 0)
+            return self.map_channels * (2 if self.memory else 1) + (2 if self.coords else 0)
         return 9 if self.name == "locomotion" else 3
+
+    @property
+    def map_channels(self) -> int:
+        """lvs: channels of one correspondence map as the model reads it (du, dv and the valid mask)."""
+        return 3 if self.use_valid_mask else 2
 
     @property
     def inputs(self) -> tuple[str, ...]:
         """What the model reads, in order (see ``train.inputs``)."""
         return {
-            "lvs": ("correspondence",),
+            "lvs": ("correspondence", "held_correspondence") if self.memory else ("correspondence",),
             "inverse-dynamics": ("rgb", "next_rgb"),
             "siamese": ("rgb", "goal_rgb"),
             "locomotion": ("prev_rgb", "rgb", "goal_rgb"),

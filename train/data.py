@@ -9,6 +9,8 @@ dataset changes.
 
 from __future__ import annotations
 
+import functools
+
 import hashlib
 import os
 import sys
@@ -175,6 +177,23 @@ class TrainData:
     def __len__(self) -> int:
         return len(self.action)
 
+    @functools.cached_property
+    def held_of(self) -> np.ndarray:
+        """(N,) ``--memory``'s held map of each frame: the row of the last earlier frame of its
+        episode whose map has a valid pixel, or -1 (none yet); what ``train.inputs.HeldMap`` gives online."""
+        n = len(self.corr)
+        seen = np.concatenate([(self.corr[i:i + 4096, ..., 2] > 0).reshape(-1, self.corr[0, ..., 2].size).any(1)
+                               for i in range(0, n, 4096)]) if n else np.zeros(0, bool)
+        out = np.full(n, -1, np.int64)
+        last = -1
+        for i in range(n):
+            if i and self.episode[i] != self.episode[i - 1]:
+                last = -1
+            out[i] = last
+            if seen[i]:
+                last = i
+        return out
+
     def indices(self, model_name: str) -> np.ndarray:
         """Frames usable by a model (inverse dynamics needs the next frame)."""
         if model_name == "inverse-dynamics":
@@ -198,4 +217,7 @@ def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:
             arrays[name] = data.rgb[idx + 1]
         elif name == "prev_rgb":
             arrays[name] = data.rgb[np.where(data.frame[idx] > 0, idx - 1, idx)]
+        elif name == "held_correspondence":
+            h = data.held_of[idx]
+            arrays[name] = np.where((h >= 0)[:, None, None, None], data.corr[np.maximum(h, 0)], np.float16(0))
     return to_tensors(arrays, cfg)

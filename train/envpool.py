@@ -56,18 +56,22 @@ class EnvRunner:
             use_servo_threads()
         # the expert's action at every stored frame (the finetune's --oracle-margin loss)
         self.oracle = Oracle() if oracle_labels else None
+        from train.inputs import HeldMap
+
+        self.held = HeldMap()  # --memory models: the episode's last map that saw the target
 
     def _arrays(self, obs: dict) -> dict:
         from train.inputs import observation_inputs
 
         cmap = self.source.apply(obs, None) if "correspondence" in self.cfg.inputs else None
-        out = observation_inputs(obs, self.cfg, cmap)
+        out = observation_inputs(obs, self.cfg, cmap, held=self.held)
         if self.oracle is not None:
             out["oracle_action"] = np.int16(self.oracle.act(obs, {"pose": self.env.pose, "goal": self.env.goal}))
         return out
 
     def reset(self, episode_index: int):
         self.source.reset()
+        self.held.reset()
         rng = np.random.default_rng([self.seed, 7, episode_index])
         obs, info = self.env.reset(options={"episode": self.env.sample_episode(rng)})
         if self.oracle is not None:

@@ -2,11 +2,13 @@
 buffer and Q-function, and the trained-policy controller alike.
 
 A model reads named inputs (``ModelConfig.inputs``): ``correspondence`` (the H x W x 3 map of
-CONTRACTS §2), ``rgb``, ``goal_rgb``, ``next_rgb`` (inverse dynamics; as a policy it reads the goal
+CONTRACTS §2), ``held_correspondence`` (``--memory``: the episode's last earlier map with a valid
+pixel, zeros before there was one; :class:`HeldMap`), ``rgb``, ``goal_rgb``, ``next_rgb`` (inverse dynamics; as a policy it reads the goal
 image: "which action leads to I_g") and ``prev_rgb`` (locomotion). Arrays are kept as they are
 stored - the map as float16 (its dataset dtype), images as uint8 - and :func:`to_tensors` turns a
 batch of them into the model's input tensors: images scaled to [-0.5, 0.5], map offsets divided by
-the image size, the valid mask kept or dropped, locomotion's three frames stacked.
+the image size, the valid mask kept or dropped, locomotion's three frames stacked, and the held
+map stacked after the current one.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 #: storage dtype of each named input
-DTYPES = {"correspondence": np.float16, "rgb": np.uint8, "goal_rgb": np.uint8, "next_rgb": np.uint8, "prev_rgb": np.uint8}
+DTYPES = {"correspondence": np.float16, "held_correspondence": np.float16, "rgb": np.uint8, "goal_rgb": np.uint8, "next_rgb": np.uint8, "prev_rgb": np.uint8}
 
 
 def image_input(x: np.ndarray):
@@ -41,21 +43,45 @@ def to_tensors(arrays: dict, cfg) -> list:
 
     out = []
     for name in cfg.inputs:
-        if name == "correspondence":
+        if name in ("correspondence", "held_correspondence"):
             out.append(correspondence_input(arrays[name], cfg.resolution, cfg.use_valid_mask))
         else:
             out.append(image_input(arrays[name]))
-    return [torch.cat(out, 1)] if cfg.name == "locomotion" else out
+    return [torch.cat(out, 1)] if cfg.name == "locomotion" or (cfg.name == "lvs" and len(out) > 1) else out
 
 
-def observation_inputs(obs: dict, cfg, cmap: np.ndarray | None = None, prev_rgb: np.ndarray | None = None) -> dict:
+class HeldMap:
+    """``held_correspondence`` online: the last map of the episode, before the current step, that
+    had a valid pixel (zeros until one had). ``reset()`` at an episode's start; ``step(cmap)``
+    returns the held map for this step, then remembers ``cmap`` if it saw the target."""
+
+    def __init__(self):
+        self._held = None
+
+    def reset(self) -> None:
+        self._held = None
+
+    def step(self, cmap: np.ndarray) -> np.ndarray:
+        out = np.zeros(np.shape(cmap), DTYPES["held_correspondence"]) if self._held is None else self._held
+        if np.asarray(cmap)[..., 2].any():
+            self._held = np.array(cmap, dtype=DTYPES["held_correspondence"])  # a copy: a source may reuse its buffer
+        return out
+
+
+def observation_inputs(obs: dict, cfg, cmap: np.ndarray | None = None, prev_rgb: np.ndarray | None = None,
+                       held: HeldMap | None = None) -> dict:
     """One env observation -> the model's named input arrays (one frame, storage dtypes). ``cmap``
     replaces the observation's correspondence map (a smoothed, corrupted or estimated one);
-    ``prev_rgb`` is locomotion's previous frame (the current one at an episode's start)."""
+    ``prev_rgb`` is locomotion's previous frame (the current one at an episode's start); ``held``
+    the episode's :class:`HeldMap` (``--memory``), stepped here."""
     out = {}
     for name in cfg.inputs:
         if name == "correspondence":
             out[name] = np.asarray(obs["correspondence"] if cmap is None else cmap).astype(DTYPES[name])
+        elif name == "held_correspondence":
+            if held is None:
+                raise ValueError("a --memory model needs the episode's HeldMap")
+            out[name] = held.step(out["correspondence"])
         elif name in ("goal_rgb", "next_rgb"):
             out[name] = obs["goal_rgb"]
         elif name == "prev_rgb":
@@ -85,8 +111,8 @@ def mirror(views: list, actions, flip, cfg):
     out = []
     for v in views:
         m = v.flip(3)
-        if cfg.name == "lvs":
-            m[:, 0] = -m[:, 0]
+        if cfg.name == "lvs":  # du of every stacked map (the current one and, with --memory, the held one)
+            m[:, ::cfg.map_channels] = -m[:, ::cfg.map_channels]
         out.append(torch.where(f[:, None, None, None], m, v))
     return out, torch.where(f, 6 - actions, actions)
 

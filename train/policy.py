@@ -62,6 +62,9 @@ class PolicyController:
         self._cmap = None
         self._prev = None
         self._loops = LoopBreaker(self.source.unloop or 1.0)
+        from train.inputs import HeldMap
+
+        self._held = HeldMap()  # --memory models
 
     @classmethod
     def from_run(cls, run_dir: Path, source: CorrespondenceSource | None = None, seed: int = 0,
@@ -85,6 +88,7 @@ class PolicyController:
     def reset(self, episode) -> None:
         self._prev = None
         self._loops.reset()
+        self._held.reset()
         self.source.reset()
         self.rng = np.random.default_rng([self.seed, *[int(abs(x) * 1000) for x in episode.start_pose]])
 
@@ -94,7 +98,7 @@ class PolicyController:
         from train.inputs import mirror_average, observation_inputs, to_tensors
 
         self._cmap = self.source.apply(observation, self.rng) if "correspondence" in self.cfg.inputs else None
-        arrays = observation_inputs(observation, self.cfg, self._cmap, self._prev)
+        arrays = observation_inputs(observation, self.cfg, self._cmap, self._prev, self._held)
         self._prev = observation["rgb"]
         views = [v.to(self.device) for v in to_tensors({k: a[None] for k, a in arrays.items()}, self.cfg)]
         with torch.no_grad():

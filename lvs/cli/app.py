@@ -140,6 +140,7 @@ def pretrain(
     eval_every: Annotated[int, typer.Option(help=doc(P, "eval_every"))] = P.eval_every,
     checkpoint_every: Annotated[int, typer.Option(help=doc(P, "checkpoint_every"))] = P.checkpoint_every,
     coords: Annotated[bool, typer.Option(help=doc(M, "coords"))] = M.coords,
+    memory: Annotated[bool, typer.Option("--memory", help=doc(M, "memory"))] = False,
     head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
     head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
     corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
@@ -154,8 +155,8 @@ def pretrain(
                                   checkpoint_every=checkpoint_every))))
         return
     steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
-    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, head_hidden=head_hidden, head_dropout=head_dropout,
-             corr=str(corr) if corr else None)
+    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, memory=memory or None, head_hidden=head_hidden,
+             head_dropout=head_dropout, corr=str(corr) if corr else None)
     cfg = P(dataset=dataset, model=mcfg, out=out or Path("runs") / f"pretrain-{model}", steps=steps, batch_size=batch_size,
             lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
             checkpoint_every=checkpoint_every)
