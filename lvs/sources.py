@@ -236,7 +236,7 @@ class CorrespondenceSource:
         if self.smooth > 1:
             cmap = smooth(cmap, self.smooth)
         if self.hold:  # a target memory: when the target leaves the view, act on where it was last seen
-            if np.asarray(cmap[..., 2]).any():
+            if cmap[..., 2].any():
                 self._held = np.array(cmap, copy=True)  # a copy: a source may reuse its output buffer
             elif self._held is not None:
                 cmap = self._held
