@@ -140,7 +140,7 @@ def pretrain(
     eval_every: Annotated[int, typer.Option(help=doc(P, "eval_every"))] = P.eval_every,
     checkpoint_every: Annotated[int, typer.Option(help=doc(P, "checkpoint_every"))] = P.checkpoint_every,
     coords: Annotated[bool, typer.Option(help=doc(M, "coords"))] = M.coords,
-    memory: Annotated[bool, typer.Option("--memory", help=doc(M, "memory"))] = False,
+    memory: Annotated[Optional[bool], typer.Option("--memory", help=doc(M, "memory"))] = M.memory,
     head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
     head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
     corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
