@@ -121,6 +121,27 @@ def densify_matches(cur: np.ndarray, goal: np.ndarray, shape: tuple[int, int], r
     return out
 
 
+class TargetMemory:
+    """The episode's last correspondence map that saw the target (had a valid pixel): the one
+    concept behind ``@hold`` (an empty map replaced by it) and ``--memory`` models' extra input
+    (``train.inputs``: the held map before the current step). ``step(cmap)`` returns the map held
+    before this step (None until one saw the target), then remembers ``cmap`` if it saw it: a copy,
+    as a source may reuse its output buffer, in ``dtype`` (None: ``cmap``'s own)."""
+
+    def __init__(self, dtype=None):
+        self.dtype = dtype
+        self._held: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._held = None
+
+    def step(self, cmap: np.ndarray) -> np.ndarray | None:
+        before = self._held
+        if np.asarray(cmap)[..., 2].any():
+            self._held = np.array(cmap, dtype=self.dtype, copy=True)
+        return before
+
+
 @dataclass
 class CorrespondenceSource:
     """Where a policy's correspondence map comes from, written ``RUN@opt@opt`` in ``lvs eval``."""
@@ -139,7 +160,7 @@ class CorrespondenceSource:
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
         self._estimator = None
-        self._held: np.ndarray | None = None
+        self._memory = TargetMemory()  # @hold
 
     @classmethod
     def for_model(cls, cfg) -> "CorrespondenceSource":
@@ -155,7 +176,7 @@ class CorrespondenceSource:
 
     def reset(self) -> None:
         """A new episode (a new goal image)."""
-        self._held = None
+        self._memory.reset()
         if self._sift is not None:
             self._sift.reset_goal()
 
@@ -236,8 +257,7 @@ class CorrespondenceSource:
         if self.smooth > 1:
             cmap = smooth(cmap, self.smooth)
         if self.hold:  # a target memory: when the target leaves the view, act on where it was last seen
-            if cmap[..., 2].any():
-                self._held = np.array(cmap, copy=True)  # a copy: a source may reuse its output buffer
-            elif self._held is not None:
-                cmap = self._held
+            before = self._memory.step(cmap)
+            if before is not None and not cmap[..., 2].any():
+                cmap = before
         return cmap

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from lvs.sources import TargetMemory
+
 #: storage dtype of each named input
 DTYPES = {"correspondence": np.float16, "held_correspondence": np.float16, "rgb": np.uint8, "goal_rgb": np.uint8, "next_rgb": np.uint8, "prev_rgb": np.uint8}
 
@@ -50,22 +52,16 @@ def to_tensors(arrays: dict, cfg) -> list:
     return [torch.cat(out, 1)] if cfg.name == "locomotion" or (cfg.name == "lvs" and len(out) > 1) else out
 
 
-class HeldMap:
-    """``held_correspondence`` online: the last map of the episode, before the current step, that
-    had a valid pixel (zeros until one had). ``reset()`` at an episode's start; ``step(cmap)``
-    returns the held map for this step, then remembers ``cmap`` if it saw the target."""
+class HeldMap(TargetMemory):
+    """``held_correspondence`` online (``--memory``): :class:`lvs.sources.TargetMemory` in the
+    input's storage dtype, zeros until a map saw the target."""
 
     def __init__(self):
-        self._held = None
-
-    def reset(self) -> None:
-        self._held = None
+        super().__init__(DTYPES["held_correspondence"])
 
     def step(self, cmap: np.ndarray) -> np.ndarray:
-        out = np.zeros(np.shape(cmap), DTYPES["held_correspondence"]) if self._held is None else self._held
-        if np.asarray(cmap)[..., 2].any():
-            self._held = np.array(cmap, dtype=DTYPES["held_correspondence"])  # a copy: a source may reuse its buffer
-        return out
+        before = super().step(cmap)
+        return np.zeros(np.shape(cmap), self.dtype) if before is None else before
 
 
 def observation_inputs(obs: dict, cfg, cmap: np.ndarray | None = None, prev_rgb: np.ndarray | None = None,

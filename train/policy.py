@@ -61,10 +61,10 @@ class PolicyController:
         self._values = np.zeros(self.cfg.num_actions, dtype=np.float32)
         self._cmap = None
         self._prev = None
-        self._loops = LoopBreaker(self.source.unloop or 1.0)
+        self._loops = LoopBreaker(self.source.unloop) if self.source.unloop else None
         from train.inputs import HeldMap
 
-        self._held = HeldMap()  # --memory models
+        self._held = HeldMap() if "held_correspondence" in self.cfg.inputs else None  # --memory models
 
     @classmethod
     def from_run(cls, run_dir: Path, source: CorrespondenceSource | None = None, seed: int = 0,
@@ -87,8 +87,9 @@ class PolicyController:
 
     def reset(self, episode) -> None:
         self._prev = None
-        self._loops.reset()
-        self._held.reset()
+        for memory in (self._loops, self._held):
+            if memory is not None:
+                memory.reset()
         self.source.reset()
         self.rng = np.random.default_rng([self.seed, *[int(abs(x) * 1000) for x in episode.start_pose]])
 
@@ -106,7 +107,7 @@ class PolicyController:
         self._values = out[0].float().cpu().numpy().astype(np.float32)
         if self.source.eps and self.rng.random() < self.source.eps:  # @epsP: a random action now and then
             return int(self.rng.integers(len(self._values)))
-        if self.source.unloop:
+        if self._loops is not None:
             return self._loops.choose(view_signature(observation["rgb"], self._cmap), self._values, self.rng)
         return int(np.argmax(self._values))
 
