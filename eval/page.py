@@ -9,8 +9,10 @@ pictures and videos copied under ``OUT/assets/``:
 - the training runs: what chose their checkpoints (the ``--val`` split) and their learning curves,
   with the test success of the evaluated snapshots (``evals/update-N/``) where an evaluation holds them.
 
-Every input is checked before anything is written: a folder that is neither a run nor an evaluation,
-or evaluations of different test datasets, stop with one line (exit 2).
+Evaluations on a val (or train) split are shown after the scores, each marked as what chose a
+test-time option or a variant, never as a score. Every input is checked before anything is written:
+a folder that is neither a run nor an evaluation, or evaluations of different *test* datasets, stop
+with one line (exit 2).
 """
 
 from __future__ import annotations
@@ -59,12 +61,18 @@ def classify(paths: list[Path]) -> tuple[list[tuple[Path, dict]], list[tuple[Pat
         else:
             raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune) nor an `lvs eval` "
                             "results folder (results.json); give only such folders")
-    ids = {(r.get("dataset_id") or r["dataset"]) for _, r in evals}
+    scored = [(p, r) for p, r in evals if _scored(r)]
+    ids = {(r.get("dataset_id") or r["dataset"]) for _, r in scored}
     if len(ids) > 1:
-        names = ", ".join(f"{p} ({r['dataset']})" for p, r in evals)
+        names = ", ".join(f"{p} ({r['dataset']})" for p, r in scored)
         raise UserError(f"the evaluations were run on different test datasets ({names}); "
                         "report one test dataset at a time (rerun `lvs eval` on the same --dataset)")
     return runs, evals
+
+
+def _scored(results: dict) -> bool:
+    """Whether an evaluation is a score (a test split); a val or train one chose or diagnosed."""
+    return results.get("split", "test") == "test"
 
 
 def _read(p: Path) -> dict:
@@ -193,8 +201,10 @@ def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Pa
     """The page of ``classify``'s runs and evaluations as blocks: ("h1"|"h2"|"p", text), ("table",
     rows), ("img"|"video", relative path)."""
     blocks: list[tuple[str, object]] = [("h1", "lvs results")]
-    if evals:
-        r0 = evals[0][1]
+    scored = [(p, r) for p, r in evals if _scored(r)]
+    chosen = [(p, r) for p, r in evals if not _scored(r)]
+    if scored:
+        r0 = scored[0][1]
         chose = sorted({v for v in (val_of(c) for _, c in runs) if v})
         on_test = [n for n, sp in chose if sp == "test"]
         said = ", ".join(f"{n} ({sp} split)" for n, sp in chose) or "no --val dataset among the given runs"
@@ -203,8 +213,13 @@ def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Pa
                             + (f"CHOSEN ON TEST: {', '.join(on_test)} - those figures are optimistic. " if on_test else "")
                             + "Intervals are 95% Wilson intervals of each seed's success; the spread is the sample "
                             "standard deviation across training seeds."))
-    for p, r in evals:
-        blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name})"))
+    for i, (p, r) in enumerate(scored + chosen):
+        if i == len(scored):
+            blocks.append(("h2", "Choices made on val (not scores)"))
+            blocks.append(("p", "These evaluations ran on a val (or train) split. They chose test-time options, variants or "
+                                "settings, or diagnose a failure; the scores above are the test split's, each run once."))
+        where = "" if _scored(r) else f" - {r.get('split')} split, {r['dataset']}: chooses, not a score"
+        blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name}){where}"))
         if r.get("suite") == "corr":
             from eval.corrsuite import table_rows
 
@@ -227,7 +242,7 @@ def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Pa
         if plot is not None:
             blocks.append(("p", "Pretrain learning curves: action accuracy on the val frames (points) and on training batches (faint)."))
             blocks.append(("img", str(plot.relative_to(out))))
-        plot = curves_plot(runs, evals, out)
+        plot = curves_plot(runs, scored, out)
         if plot is not None:
             blocks.append(("p", "Finetune learning curves: success on the val episodes that chose best/ (solid) and, "
                                 "where evaluated, the test success of the same snapshots (dashed)."))

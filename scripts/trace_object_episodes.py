@@ -4,7 +4,8 @@ pixels of the map the policy saw are valid (0: the object is out of view) and th
     .venv/bin/python scripts/trace_object_episodes.py DATASET RUN[@option...] N [OUT.json]
 
 prints the share of steps with an empty map in reached and failed episodes, how the failures end
-(collision, timeout) and the last 16 steps of each failure as `valid-pixels:action`."""
+(collision, timeout) and the last 16 steps of each failure as `valid-pixels:action` (`*`: not the argmax, a step
+taken by ``@unloop`` or ``@eps``)."""
 
 import json
 import sys
@@ -26,7 +27,10 @@ def main(dataset: str, method: str, n: int, out: str | None = None) -> None:
     episodes = []
     for ep in [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]:
         trace = []
-        hook = lambda obs, info, a, *rest: trace.append((int((ctrl.explain().correspondence[..., 2] > 0).sum()), int(a)))  # noqa: E731
+        def hook(obs, info, a, *rest):
+            x = ctrl.explain()  # "*": the action is not the argmax (an @unloop or @eps step)
+            trace.append((int((x.correspondence[..., 2] > 0).sum()), f"{int(a)}{'' if int(a) == int(np.argmax(x.values)) else '*'}"))
+
         rec = run_episode(env, ctrl, ep, hook)
         episodes.append({"reached": bool(rec.object_success), "collision": rec.collision, "trace": trace})
     env.close()

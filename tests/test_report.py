@@ -87,11 +87,20 @@ def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
     r = _lvs("report", "page", ev, tmp_path, "--out", out)  # tmp_path is neither a run nor an evaluation
     assert r.returncode == 2 and str(tmp_path) in r.stderr and "neither a run folder" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
-    other = tmp_path / "ev-val"
-    assert _lvs("eval", "--dataset", tiny_val, "--out", other, "--method", "oracle").returncode == 0
+    from datagen.generate import DatagenConfig, run
+
+    other_test = run(DatagenConfig(out=tmp_path / "test2", split="test", episodes=2, seed=5, resolution=64, shard_size=2))
+    other = tmp_path / "ev-test2"
+    assert _lvs("eval", "--dataset", other_test, "--out", other, "--method", "oracle").returncode == 0
     r = _lvs("report", "page", ev, other, "--out", out)
     assert r.returncode == 2 and "different test datasets" in r.stderr and not out.exists()
-    assert _lvs("report", "page", ev, "--out", out).returncode == 0
+    # a val-split evaluation goes on the page beside the test one, marked as a choice, not a score
+    val_ev = tmp_path / "ev-val"
+    assert _lvs("eval", "--dataset", tiny_val, "--out", val_ev, "--method", "oracle").returncode == 0
+    assert _lvs("report", "page", ev, val_ev, "--out", out).returncode == 0
+    md = (out / "README.md").read_text()
+    assert md.index("Choices made on val (not scores)") < md.index("(ev-val) - val split")
+    assert md.index("Scored on") < md.index("Choices made on val")
     before = (out / "index.html").read_text()
     r = _lvs("report", "page", *runs, "--out", out)
     assert r.returncode == 2 and "--overwrite" in r.stderr and (out / "index.html").read_text() == before

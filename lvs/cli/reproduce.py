@@ -178,7 +178,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
         steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-ch", ev / "objects-detector",
-                                         *((ev / "objects-rgb",) if s.corr_steps else ()), *objects,
+                                         *((ev / "objects-rgb",) if s.corr_steps else ()), ev / "objects-ch-val", *objects,
                                          "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
