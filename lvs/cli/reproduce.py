@@ -155,6 +155,14 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide),
                                           *m(loops)]))
         steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide), *m(loops)]))
+        for seed in s.seeds:  # a second finetune of each best/ with 3 in 4 crop goals (session 17), chosen against it on val
+            steps.append((f"finetune-lvs-mixed50-ch-more-s{seed}",
+                          ["finetune", "--init", ft("lvs-mixed50-ch", seed) / "best", "--goal", "mixed", "--crop-share", 0.75,
+                           "--out", ft("lvs-mixed50-ch-more", seed), "--val", ds["val-mixed50"], "--steps", s.finetune_steps // 2,
+                           "--seed", seed, "--eval-every", s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+        more = [ft("lvs-mixed50-ch-more", k) / "best" for k in s.seeds]
+        steps.append(("eval-objects-ch-more-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-more-val",
+                                                   *m(more), *m(f"{p}@unloop" for p in more)]))
         objects = [ft("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed50-ch", k) for k in s.seeds]
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
