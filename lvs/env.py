@@ -62,6 +62,7 @@ class ServoNavEnv(gym.Env):
         reward: str = "dist-minimize",
         distance: str = "polar",
         success_bonus: float = 0.0,
+        collision_penalty: float = 0.0,
         renderer: str = "tiny",
         render_mode: str | None = None,
         max_sample_tries: int = 200,
@@ -109,6 +110,9 @@ class ServoNavEnv(gym.Env):
         self.reward_name, self.distance_name = reward, distance
         self._reward_fn, self._dist_fn = REWARDS[reward], DISTANCES[distance]
         self.success_bonus = float(success_bonus)
+        if not collision_penalty >= 0:
+            raise ValueError(f"collision_penalty must be >= 0, got {collision_penalty}")
+        self.collision_penalty = float(collision_penalty)
         self.renderer = renderer
         self.render_mode = render_mode
         self.max_sample_tries = max_sample_tries
@@ -310,10 +314,10 @@ class ServoNavEnv(gym.Env):
     def _move(self, new):
         self.steps += 1
         if self.world.scene.segment_collides(self.pose, new, ROBOT_RADIUS, step=0.05):
-            # the robot stops where it was; the episode ends as a failure with reward 0
+            # the robot stops where it was; the episode ends as a failure, with reward -collision_penalty (default 0)
             self.collided = True
             obs = self._observe()
-            return obs, 0.0, True, False, self._info(success=False, outcome=self.object_outcome())
+            return obs, -self.collision_penalty, True, False, self._info(success=False, outcome=self.object_outcome())
         self.pose = new
         d = self._dist_fn(self.pose, self.goal)
         reward = self._reward_fn(self._d, d, self.d_init)

@@ -58,6 +58,13 @@ def test_explicit_episode_and_collision_stops_robot():
     assert steps <= 2
     del goal
     env.close()
+    # with a collision penalty the same collision is rewarded -P, and nothing else changes
+    env = gym.make("lvs/ServoNav-v0", resolution=64, collision_penalty=0.5).unwrapped
+    env.reset(options={"episode": Episode("textured_0000", start, (start[0] - 1.0 * np.cos(heading), start[1], heading))})
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(3)
+    assert info["collision"] and term and r == -0.5
+    env.close()
 
 
 def test_oracle_rollout_reaches_goal_and_truncation():

@@ -198,6 +198,8 @@ class FinetuneConfig:
     """Distance the reward uses: polar (d_polar) or pose (LaValle)."""
     success_bonus: float = 1.0
     """Reward added on success (1 = a whole path's distance reward; the authors' code used 50 on their scale)."""
+    collision_penalty: float | None = None
+    """Reward -P for a step that collides (the episode ends either way). Default: none, a collision just ends the episode with reward 0."""
     smooth: int | None = None
     """Averaging filter on the correspondence map. Default: the init run's (0 from scratch)."""
     corr: str | None = None
@@ -297,6 +299,8 @@ class FinetuneConfig:
             raise UserError(f"--buffer-size ({self.buffer_size}) must hold --learning-starts ({self.learning_starts}) transitions")
         if not (self.lr > 0 and 0 < self.gamma < 1 and 0 < self.tau <= 1 and self.grad_clip > 0 <= self.oracle_margin):
             raise UserError("need --lr > 0, 0 < --gamma < 1, 0 < --tau <= 1, --grad-clip > 0 and --oracle-margin >= 0")
+        if self.collision_penalty is not None and not self.collision_penalty >= 0:
+            raise UserError(f"--collision-penalty must be >= 0 (the reward of a colliding step is minus it), got {self.collision_penalty}")
         if self.eps_start is None:
             self.eps_start = 0.9 if self.init is None else 0.3
         if not (0 <= self.eps_end <= self.eps_start <= 1 and self.eps_decay > 0):

@@ -34,7 +34,8 @@ def stored_arrays(cfg) -> dict:
 def env_kwargs(cfg, resolution: int) -> dict:
     """``ServoNavEnv`` arguments of a finetune config's training env."""
     return dict(scenes=cfg.scenes or "train", resolution=resolution, max_steps=cfg.max_steps, reward=cfg.reward,
-                distance=cfg.distance, success_bonus=cfg.success_bonus, goal=getattr(cfg, "goal", None) or "view",
+                distance=cfg.distance, success_bonus=cfg.success_bonus,
+                collision_penalty=getattr(cfg, "collision_penalty", None) or 0.0, goal=getattr(cfg, "goal", None) or "view",
                 crop_share=getattr(cfg, "crop_share", None))
 
 

@@ -175,6 +175,7 @@ def finetune(
     reward: Annotated[str, typer.Option(help=doc(FT, "reward"))] = FT.reward,
     distance: Annotated[str, typer.Option(help=doc(FT, "distance"))] = FT.distance,
     success_bonus: Annotated[float, typer.Option(help=doc(FT, "success_bonus"))] = FT.success_bonus,
+    collision_penalty: Annotated[Optional[float], typer.Option(help=doc(FT, "collision_penalty"))] = None,
     resolution: Annotated[Optional[int], typer.Option(help=doc(FT, "resolution"))] = None,
     batch_size: Annotated[int, typer.Option(help=doc(FT, "batch_size"))] = FT.batch_size,
     lr: Annotated[float, typer.Option(help=doc(FT, "lr"))] = FT.lr,
@@ -209,6 +210,7 @@ def finetune(
     """Finetune a policy online with DQN in the simulator over the train scenes, from a pretrained perception module (--init) or from scratch (--model lvs). Writes model.safetensors (last), best/ (best --val success, the start included), evals/update-N/ (each evaluated policy), metrics.jsonl, TensorBoard and learning_curve.png. The defaults (dist-delta reward, success bonus, oracle margin) hold the pretrained policy's gains; --reward dist-minimize --success-bonus 0 --oracle-margin 0 is the paper's DQN."""
     cfg = FT(
         out=out, init=init, model=model, steps=steps, val=val, reward=reward, distance=distance, success_bonus=success_bonus,
+        collision_penalty=collision_penalty,
         resolution=resolution, batch_size=batch_size, lr=lr, gamma=gamma, buffer_size=buffer_size,
         learning_starts=learning_starts, target_update=target_update, tau=tau, double=double, eps_start=eps_start,
         eps_end=eps_end, eps_decay=eps_decay, freeze_encoder=freeze_encoder, calibrate_head=calibrate_head, dueling=dueling, smooth=smooth, corr=str(corr) if corr else None, goal=goal,
