@@ -47,8 +47,9 @@ class Group:
     summaries: list = field(default_factory=list)
 
 
-def classify(paths: list[Path]) -> tuple[list[tuple[Path, dict]], list[tuple[Path, dict]]]:
-    """(runs, evaluations): each path's config.json or results.json; a UserError for anything else."""
+def classify(paths: list[Path]) -> tuple[list, list, list]:
+    """(runs, scored, chosen): each path's config.json or results.json, the evaluations split into scores (a test split)
+    and choices (a val or train split); a UserError for anything else."""
     runs, evals = [], []
     for p in map(Path, paths):
         if (p / "results.json").is_file():
@@ -62,12 +63,13 @@ def classify(paths: list[Path]) -> tuple[list[tuple[Path, dict]], list[tuple[Pat
             raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune) nor an `lvs eval` "
                             "results folder (results.json); give only such folders")
     scored = [(p, r) for p, r in evals if _scored(r)]
+    chosen = [(p, r) for p, r in evals if not _scored(r)]
     ids = {(r.get("dataset_id") or r["dataset"]) for _, r in scored}
     if len(ids) > 1:
         names = ", ".join(f"{p} ({r['dataset']})" for p, r in scored)
         raise UserError(f"the evaluations were run on different test datasets ({names}); "
                         "report one test dataset at a time (rerun `lvs eval` on the same --dataset)")
-    return runs, evals
+    return runs, scored, chosen
 
 
 def _scored(results: dict) -> bool:
@@ -197,12 +199,11 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
     return rows
 
 
-def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Path) -> list[tuple[str, object]]:
-    """The page of ``classify``'s runs and evaluations as blocks: ("h1"|"h2"|"p", text), ("table",
+def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen: list[tuple[Path, dict]],
+          out: Path) -> list[tuple[str, object]]:
+    """The page of ``classify``'s runs, scores and choices as blocks: ("h1"|"h2"|"p", text), ("table",
     rows), ("img"|"video", relative path)."""
     blocks: list[tuple[str, object]] = [("h1", "lvs results")]
-    scored = [(p, r) for p, r in evals if _scored(r)]
-    chosen = [(p, r) for p, r in evals if not _scored(r)]
     if scored:
         r0 = scored[0][1]
         chose = sorted({v for v in (val_of(c) for _, c in runs) if v})
@@ -218,7 +219,7 @@ def build(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], out: Pa
             blocks.append(("h2", "Choices made on val (not scores)"))
             blocks.append(("p", "These evaluations ran on a val (or train) split. They chose test-time options, variants or "
                                 "settings, or diagnose a failure; the scores above are the test split's, each run once."))
-        where = "" if _scored(r) else f" - {r.get('split')} split, {r['dataset']}: chooses, not a score"
+        where = "" if i < len(scored) else f" - {r.get('split')} split, {r['dataset']}: chooses, not a score"
         blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name}){where}"))
         if r.get("suite") == "corr":
             from eval.corrsuite import table_rows
@@ -292,7 +293,7 @@ def render_html(blocks) -> str:
 def write(paths: list[Path], out: Path, overwrite: bool = False) -> Path:
     """Check every input, build the page in a temporary folder beside ``out``, then move it in."""
     out = Path(out)
-    runs, evals = classify(paths)  # every input checked before anything is written
+    runs, scored, chosen = classify(paths)  # every input checked before anything is written
     if out.exists() and any(out.iterdir()) and not (out / "index.html").exists():
         raise UserError(f"--out {out} holds other files; choose a new or empty folder")
     if (out / "index.html").exists() and not overwrite:
@@ -301,7 +302,7 @@ def write(paths: list[Path], out: Path, overwrite: bool = False) -> Path:
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        blocks = build(runs, evals, tmp)
+        blocks = build(runs, scored, chosen, tmp)
         (tmp / "README.md").write_text(render_md(blocks))
         (tmp / "index.html").write_text(render_html(blocks))
     except BaseException:

@@ -84,11 +84,12 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append((f"pretrain-{tag}-s{seed}", ["pretrain", "--dataset", train, "--val", val, "--model", model, *opt,
                                                   "--out", pre(tag, seed), "--steps", n, "--seed", seed, "--eval-every", max(n // 15, 1)]))
 
-    def finetune(tag: str, seed: int, init: str, val: Path, *opt, tail: list | tuple = ()) -> None:
-        """The step finetune-TAG-sSEED: from pretrain-INIT-sSEED, chosen on ``val``, checkpointed at every val evaluation
-        (``opt`` after --init, ``tail`` after the common options)."""
-        steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", pre(init, seed), *opt, "--out", ft(tag, seed), "--val", val,
-                                                  "--steps", s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
+    def finetune(tag: str, seed: int, init: str | Path, val: Path, *opt, tail: list | tuple = (), steps_n: int | None = None) -> None:
+        """The step finetune-TAG-sSEED: from pretrain-INIT-sSEED (or from the run folder ``init``, when it is a Path), chosen
+        on ``val``, checkpointed at every val evaluation (``opt`` after --init, ``tail`` after the common options)."""
+        start = init if isinstance(init, Path) else pre(init, seed)
+        steps.append((f"finetune-{tag}-s{seed}", ["finetune", "--init", start, *opt, "--out", ft(tag, seed), "--val", val,
+                                                  "--steps", steps_n or s.finetune_steps, "--seed", seed, "--eval-every", s.eval_every,
                                                   "--checkpoint-every", s.eval_every, *tail, *s.extra]))
 
     for model, n in (("lvs", s.pretrain_steps), *((b, s.baseline_steps) for b in s.baselines)):
@@ -156,10 +157,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                           *m(loops)]))
         steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide), *m(loops)]))
         for seed in s.seeds:  # a second finetune of each best/ with 3 in 4 crop goals (session 17), chosen against it on val
-            steps.append((f"finetune-lvs-mixed50-ch-more-s{seed}",
-                          ["finetune", "--init", ft("lvs-mixed50-ch", seed) / "best", "--goal", "mixed", "--crop-share", 0.75,
-                           "--out", ft("lvs-mixed50-ch-more", seed), "--val", ds["val-mixed50"], "--steps", s.finetune_steps // 2,
-                           "--seed", seed, "--eval-every", s.eval_every, "--checkpoint-every", s.eval_every, *s.extra]))
+            finetune("lvs-mixed50-ch-more", seed, ft("lvs-mixed50-ch", seed) / "best", ds["val-mixed50"], "--goal", "mixed",
+                     "--crop-share", 0.75, steps_n=s.finetune_steps // 2)
         more = [ft("lvs-mixed50-ch-more", k) / "best" for k in s.seeds]
         steps.append(("eval-objects-ch-more-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-more-val",
                                                    *m(more), *m(f"{p}@unloop" for p in more)]))
