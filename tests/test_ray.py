@@ -4,6 +4,7 @@ middle of a shard, eval outcomes, and the bad inputs. CI installs the extra (LVS
 import hashlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -48,12 +49,20 @@ def cluster(tmp_path_factory):
     """A real Ray head node with 2 CPUs, joined through --ray-address (as a multi-node setup would)."""
     port = _free_port()
     tmp = tmp_path_factory.mktemp("ray")
+    # Ray >= 2.5x runs with token authentication: every process of the cluster (the head node, each
+    # `lvs --ray-address` driver) reads the same token. A fresh one for this cluster, in the test's folder.
+    token = tmp / "auth_token"
+    token.write_text(secrets.token_hex(32))
     cli = [sys.executable, "-m", "ray.scripts.scripts"]
-    r = subprocess.run([*cli, "start", "--head", "--num-cpus", "2", "--port", str(port), "--include-dashboard", "false",
-                        "--disable-usage-stats"], capture_output=True, text=True, timeout=180, cwd=tmp)
-    assert r.returncode == 0, r.stderr[-2000:]
-    yield f"127.0.0.1:{port}"
-    subprocess.run([*cli, "stop", "--force"], capture_output=True, timeout=120)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_AUTH_TOKEN_PATH", str(token))
+        r = subprocess.run([*cli, "start", "--head", "--num-cpus", "2", "--port", str(port), "--include-dashboard", "false",
+                            "--disable-usage-stats"], capture_output=True, text=True, timeout=180, cwd=tmp)
+        try:
+            assert r.returncode == 0, r.stderr[-2000:]
+            yield f"127.0.0.1:{port}"
+        finally:
+            subprocess.run([*cli, "stop", "--force"], capture_output=True, timeout=120)
 
 
 @pytest.fixture(scope="module")
