@@ -127,6 +127,10 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         textured = [a for sid in default_scene_ids("test") if sid.startswith("textured") for a in ("--scene", sid)]
         steps.append(("datagen-test-object", ["datagen", "--out", ds["test-object"], "--split", "test", "--goal", "object", *textured,
                                               "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
+        ds["val-object"] = d / f"val-object-{s.resolution}"  # 300 crops on the textured val scenes: what chooses between object recipes
+        textured_val = [a for sid in default_scene_ids("val") if sid.startswith("textured") for a in ("--scene", sid)]
+        steps.append(("datagen-val-object", ["datagen", "--out", ds["val-object"], "--split", "val", "--goal", "object", *textured_val,
+                                             "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
         for seed in s.seeds:  # the view policy's own pretrain, finetuned on mixed goals: only the goals differ
             finetune("lvs-mixed", seed, "lvs", ds["val-mixed"], "--goal", "mixed")
         mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
@@ -153,6 +157,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         loops = [f"{p}@unloop" for p in wide]  # the test-time option chosen on val (eval-objects-ch-val)
         steps.append(("eval-objects-ch-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-val", *m(wide), *m(loops),
                                               *m(f"{p}@eps0.05" for p in wide)]))
+        steps.append(("eval-objects-ch-val-object", ["eval", "--dataset", ds["val-object"], "--out", ev / "objects-ch-val-object",
+                                                     *m(loops)]))
         steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide),
                                           *m(loops)]))
         steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide), *m(loops)]))
@@ -185,7 +191,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
         steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-ch", ev / "objects-detector",
-                                         *((ev / "objects-rgb",) if s.corr_steps else ()), ev / "objects-ch-val", *objects,
+                                         *((ev / "objects-rgb",) if s.corr_steps else ()), ev / "objects-ch-val",
+                                         ev / "objects-ch-val-object", *objects,
                                          "--out", out / "report-objects", "--overwrite"]))
     return [(name, [str(a) for a in args]) for name, args in steps]
 
