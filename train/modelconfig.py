@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from lvs.errors import UserError
+from lvs.geometry import NUM_ACTIONS  # noqa: F401  (re-exported: the 7 actions are defined once, with their headings)
 
 MODEL_NAMES = ("lvs", "inverse-dynamics", "siamese", "locomotion")
 #: models with a single-frame form, usable as a Q-function online
 ONLINE_MODELS = ("lvs", "siamese", "inverse-dynamics")
-NUM_ACTIONS = 7
 
 
 @dataclass

@@ -124,13 +124,12 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         steps.append(("datagen-val-mixed", ["datagen", "--out", ds["val-mixed"], "--split", "val", "--goal", "mixed",  # twice the view val: about 1 in 5 is a crop
                                             "--episodes", 2 * s.val, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
         ds["test-object"] = d / f"test-object-{s.resolution}"
-        textured = [a for sid in default_scene_ids("test") if sid.startswith("textured") for a in ("--scene", sid)]
-        steps.append(("datagen-test-object", ["datagen", "--out", ds["test-object"], "--split", "test", "--goal", "object", *textured,
-                                              "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
         ds["val-object"] = d / f"val-object-{s.resolution}"  # 300 crops on the textured val scenes: what chooses between object recipes
-        textured_val = [a for sid in default_scene_ids("val") if sid.startswith("textured") for a in ("--scene", sid)]
-        steps.append(("datagen-val-object", ["datagen", "--out", ds["val-object"], "--split", "val", "--goal", "object", *textured_val,
-                                             "--episodes", s.test, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
+        for split in ("test", "val"):  # crops on the split's textured scenes (the others have no furniture)
+            textured = [a for sid in default_scene_ids(split) if sid.startswith("textured") for a in ("--scene", sid)]
+            steps.append((f"datagen-{split}-object", ["datagen", "--out", ds[f"{split}-object"], "--split", split, "--goal", "object",
+                                                      *textured, "--episodes", s.test, "--seed", 0, "--workers", workers,
+                                                      "--resolution", s.resolution]))
         for seed in s.seeds:  # the view policy's own pretrain, finetuned on mixed goals: only the goals differ
             finetune("lvs-mixed", seed, "lvs", ds["val-mixed"], "--goal", "mixed")
         mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
