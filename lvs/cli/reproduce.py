@@ -32,6 +32,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from lvs.cli.reproduce_objects import method_args, object_steps
 from lvs.proc import CORE_SHARE_ENV, cores_per_job, held_locks
 
 
@@ -100,7 +101,6 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
             finetune(tag, seed, "lvs", ds["val"],
                      tail=(["--reward", reward, "--distance", distance, "--success-bonus", 0, "--oracle-margin", 0] if reward else []))
     ev = out / "eval"
-    m = lambda paths: [x for p in paths for x in ("--method", p)]
     rgb: list = []  # images only: the estimator, the policy trained on its maps, and the table
     if s.corr_steps:
         corr = r / "corr" / "best"  # the estimator's weights chosen on val
@@ -113,74 +113,24 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
             finetune("lvs-rgb", seed, "lvs-rgb", ds["val"])
         rgb = [ft("lvs-rgb", k) for k in s.seeds] + [pre("lvs-rgb", k) for k in s.seeds]
         steps.append(("eval-rgb", ["eval", "--dataset", ds["test"], "--out", ev / "rgb", "--video", 2,
-                                   *m([ft("lvs-rgb", k) / "best" for k in s.seeds]),
-                                   *m([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
+                                   *method_args([ft("lvs-rgb", k) / "best" for k in s.seeds]),
+                                   *method_args([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
                                    "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
-    objects: list = []  # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
-    if s.objects:
-        from lvs.scenes import default_scene_ids
-
-        ds["val-mixed"] = d / f"val-mixed-{s.resolution}"
-        steps.append(("datagen-val-mixed", ["datagen", "--out", ds["val-mixed"], "--split", "val", "--goal", "mixed",  # twice the view val: about 1 in 5 is a crop
-                                            "--episodes", 2 * s.val, "--seed", 0, "--workers", workers, "--resolution", s.resolution]))
-        ds["test-object"] = d / f"test-object-{s.resolution}"
-        ds["val-object"] = d / f"val-object-{s.resolution}"  # 300 crops on the textured val scenes: what chooses between object recipes
-        for split in ("test", "val"):  # crops on the split's textured scenes (the others have no furniture)
-            textured = [a for sid in default_scene_ids(split) if sid.startswith("textured") for a in ("--scene", sid)]
-            steps.append((f"datagen-{split}-object", ["datagen", "--out", ds[f"{split}-object"], "--split", split, "--goal", "object",
-                                                      *textured, "--episodes", s.test, "--seed", 0, "--workers", workers,
-                                                      "--resolution", s.resolution]))
-        for seed in s.seeds:  # the view policy's own pretrain, finetuned on mixed goals: only the goals differ
-            finetune("lvs-mixed", seed, "lvs", ds["val-mixed"], "--goal", "mixed")
-        mixed = [ft("lvs-mixed", k) / "best" for k in s.seeds]
-        view = [ft("lvs", k) / "best" for k in s.seeds]
-        steps.append(("eval-objects", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects", "--video", 2, "--method", "oracle",
-                                       "--method", "ibvs", *m(view), *m(mixed)]))
-        if s.corr_steps:  # the same on the estimator's maps (images only)
-            c = r / "corr" / "best"
-            steps.append(("eval-objects-rgb", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-rgb",
-                                               *m(f"{p}@corr:{c}" for p in view + mixed), "--method", f"ibvs-corr:{c}-gtdepth@gain0.3"]))
-        steps.append(("eval-objects-detector", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-detector", "--suite",
-                                                "detector", "--method", "ibvs", *m(mixed)]))
-        steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *m(mixed)]))  # view goals
-        # the crop-heavy, wider recipe (README "A wider network"): crops in half of the episodes, --coords --head-hidden 256
-        for k, split, n, sd in (("train-mixed50", "train", 3 * s.train // 2, 3), ("val-mixed50", "val", 10 * s.val // 3, 0)):
-            ds[k] = d / f"{k}-{s.resolution}"
-            steps.append((f"datagen-{k}", ["datagen", "--out", ds[k], "--split", split, "--goal", "mixed", "--crop-share", 0.5,
-                                           "--episodes", n, "--seed", sd, "--workers", workers, "--resolution", s.resolution]))
-        for seed in s.seeds:
-            pretrain("lvs-mixed50-ch", seed, "lvs", ds["train-mixed50"], ds["val-mixed50"], s.pretrain_steps,
-                     "--coords", "--head-hidden", 256)
-            finetune("lvs-mixed50-ch", seed, "lvs-mixed50-ch", ds["val-mixed50"], "--goal", "mixed", "--crop-share", 0.5)
-        wide = [ft("lvs-mixed50-ch", k) / "best" for k in s.seeds]
-        loops = [f"{p}@unloop" for p in wide]  # the test-time option chosen on val (eval-objects-ch-val)
-        steps.append(("eval-objects-ch-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-val", *m(wide), *m(loops),
-                                              *m(f"{p}@eps0.05" for p in wide)]))
-        steps.append(("eval-objects-ch-val-object", ["eval", "--dataset", ds["val-object"], "--out", ev / "objects-ch-val-object",
-                                                     *m(loops)]))
-        steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *m(wide),
-                                          *m(loops)]))
-        steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *m(wide), *m(loops)]))
-        for seed in s.seeds:  # a second finetune of each best/ with 3 in 4 crop goals (session 17), chosen against it on val
-            finetune("lvs-mixed50-ch-more", seed, ft("lvs-mixed50-ch", seed) / "best", ds["val-mixed50"], "--goal", "mixed",
-                     "--crop-share", 0.75, steps_n=s.finetune_steps // 2)
-        more = [ft("lvs-mixed50-ch-more", k) / "best" for k in s.seeds]
-        steps.append(("eval-objects-ch-more-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-more-val",
-                                                   *m(more), *m(f"{p}@unloop" for p in more)]))
-        objects = [ft("lvs-mixed", k) for k in s.seeds] + [ft("lvs-mixed50-ch", k) for k in s.seeds]
+    # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
+    objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
-    steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *m(table1)]))
+    steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *method_args(table1)]))
     table2 = [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards)) for k in s.seeds]
     steps.append(("eval-table2", ["eval", "--dataset", ds["test"], "--out", ev / "table2", "--suite", "table2",
-                                  *m(r / "best" for r in table2), *m(table2)]))  # val-chosen, then each run's last checkpoint
-    steps.append(("eval-table3", ["eval", "--dataset", ds["test"], "--out", ev / "table3", "--suite", "table3", *m(best),
+                                  *method_args(r / "best" for r in table2), *method_args(table2)]))  # val-chosen, then each run's last checkpoint
+    steps.append(("eval-table3", ["eval", "--dataset", ds["test"], "--out", ev / "table3", "--suite", "table3", *method_args(best),
                                   "--video", 2]))
     if s.noise:
-        steps.append(("eval-noise", ["eval", "--dataset", ds["test"], "--out", ev / "noise", "--suite", "noise", *m(best)]))
+        steps.append(("eval-noise", ["eval", "--dataset", ds["test"], "--out", ev / "noise", "--suite", "noise", *method_args(best)]))
     for k in s.seeds:  # the test curve of each seed's finetune: every snapshot it evaluated on val
         snaps = [ft("lvs", k) / "evals" / f"update-{u:07d}" for u in range(0, s.finetune_steps + 1, s.eval_every)]
-        steps.append((f"eval-curves-s{k}", ["eval", "--dataset", ds["test"], "--out", ev / f"curves-s{k}", *m(snaps)]))
+        steps.append((f"eval-curves-s{k}", ["eval", "--dataset", ds["test"], "--out", ev / f"curves-s{k}", *method_args(snaps)]))
     runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
                                                                           for k in s.seeds] + rgb
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
