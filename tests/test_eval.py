@@ -9,7 +9,7 @@ import pytest
 from eval.ibvs import IBVS, interaction_matrix
 from lvs.camera import project, renderer_intrinsics, world_to_camera
 from lvs.episodes import Episode
-from lvs.geometry import step_pose, wrap
+from lvs.geometry import HEADING_OFFSETS, step_pose, wrap
 
 
 @pytest.fixture(scope="module")
@@ -464,3 +464,41 @@ def test_mirror_tta_policy_is_mirror_equivariant(tmp_path):
         assert 0 <= plain.act(o, {}) < 7
         p.append(plain.explain().values)
     assert not np.allclose(p[1], p[0][::-1], rtol=1e-4, atol=1e-5)  # a random net alone is not
+
+
+def test_track_turns_toward_where_the_target_was_last_seen(tmp_path):
+    """@track: with an empty map (target out of view) the policy turns toward the bearing at which
+    the real camera model last saw the target, less the turns taken since; with the target in view
+    the policy acts; a model without a correspondence input is refused in one line."""
+    import torch
+
+    from lvs.errors import UserError
+    from lvs.sources import CorrespondenceSource
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+
+    pose, K = (1.0, 2.0, 0.5), renderer_intrinsics(64)
+    right = pose[2] - math.pi / 6  # a point 30 degrees clockwise of the heading, 2 m away
+    point = np.array([[pose[0] + 2 * math.cos(right), pose[1] + 2 * math.sin(right), 0.5]])
+    u, v = project(world_to_camera(point, pose), K)[0]
+    assert u > K.cx  # clockwise is right in the image
+    seen = np.zeros((64, 64, 3), np.float32)
+    seen[int(v) - 1:int(v) + 2, int(u) - 1:int(u) + 2, 2] = 1.0
+    empty = np.zeros_like(seen)
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)).eval(), tmp_path / "m")
+    pol = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["track"]))
+    assert pol.name == "m@track"
+    obs = lambda cmap: {"rgb": np.zeros((64, 64, 3), np.uint8), "goal_rgb": np.zeros((64, 64, 3), np.uint8), "correspondence": cmap}  # noqa: E731
+    pol.reset(type("E", (), {"start_pose": pose})())
+    first = pol.act(obs(seen), {})
+    assert first == int(np.argmax(pol.explain().values))  # in view: the policy's own action
+    assert pol._track.bearing == pytest.approx(-math.pi / 6 - HEADING_OFFSETS[first], abs=0.06)
+    pol._track.bearing = -math.pi / 6  # as if the policy had gone straight on
+    assert pol.act(obs(empty), {}) == 1  # out of view: the -30 degree turn toward it
+    assert pol.act(obs(empty), {}) == 3  # facing it now: straight on
+    pol.reset(type("E", (), {"start_pose": pose})())
+    assert pol._track.bearing is None  # a new episode forgets it
+    save_model(build_model(ModelConfig(name="siamese", resolution=64)).eval(), tmp_path / "rgb")
+    with pytest.raises(UserError, match="@track needs a policy that reads a correspondence map"):
+        PolicyController.from_run(tmp_path / "rgb", CorrespondenceSource.parse(["track"]))

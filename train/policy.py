@@ -52,6 +52,40 @@ class LoopBreaker:
         return a
 
 
+class BearingTracker:
+    """``@track``: where the map has no valid pixel (the target is out of view) the policy has nothing
+    to act on; a memory-less one then takes a fixed turn and circles. This instead turns toward where
+    the target was last seen: the bearing of the valid pixels' mean column in the last map that had
+    any, minus the turns the robot made since (its own actions: odometry, no pose). The forward
+    motion's effect on the bearing is ignored. Anywhere else the policy acts."""
+
+    def __init__(self, resolution: int):
+        from lvs.camera import renderer_intrinsics
+
+        self.K = renderer_intrinsics(resolution)
+        self.bearing: float | None = None  # radians, counter-clockwise (as the heading offsets)
+
+    def reset(self) -> None:
+        self.bearing = None
+
+    def choose(self, cmap: np.ndarray) -> int | None:
+        """The action toward the last-seen target when ``cmap`` has no valid pixel (None otherwise, or
+        when the target was never seen)."""
+        from lvs.geometry import nearest_action
+
+        cols = np.nonzero(np.asarray(cmap)[..., 2] > 0)[1]
+        if cols.size:  # in view: camera x points right, so a target right of centre is a clockwise bearing
+            self.bearing = -float(np.arctan((cols.mean() - self.K.cx) / self.K.fx))
+            return None
+        return None if self.bearing is None else nearest_action(self.bearing)
+
+    def turned(self, action: int) -> None:
+        from lvs.geometry import HEADING_OFFSETS, wrap
+
+        if self.bearing is not None:
+            self.bearing = wrap(self.bearing - HEADING_OFFSETS[int(action)])
+
+
 class PolicyController:
     def __init__(self, net, source: CorrespondenceSource | None = None, seed: int = 0, device: str = "cpu",
                  name: str = "policy"):
@@ -62,6 +96,11 @@ class PolicyController:
         self._cmap = None
         self._prev = None
         self._loops = LoopBreaker(self.source.unloop) if self.source.unloop else None
+        if self.source.track and "correspondence" not in self.cfg.inputs:
+            from lvs.errors import UserError
+
+            raise UserError(f"@track needs a policy that reads a correspondence map (an lvs model); this one reads {', '.join(self.cfg.inputs)}")
+        self._track = BearingTracker(self.cfg.resolution) if self.source.track else None
         from train.inputs import HeldMap
 
         self._held = HeldMap() if "held_correspondence" in self.cfg.inputs else None  # --memory models
@@ -87,7 +126,7 @@ class PolicyController:
 
     def reset(self, episode) -> None:
         self._prev = None
-        for memory in (self._loops, self._held):
+        for memory in (self._loops, self._held, self._track):
             if memory is not None:
                 memory.reset()
         self.source.reset()
@@ -105,8 +144,16 @@ class PolicyController:
         with torch.no_grad():
             out = mirror_average(self.net, views, self.cfg) if self.source.mirror else self.net(*views)
         self._values = out[0].float().cpu().numpy().astype(np.float32)
+        action = self._choose(observation)
+        if self._track is not None:
+            self._track.turned(action)
+        return action
+
+    def _choose(self, observation: dict) -> int:
         if self.source.eps and self.rng.random() < self.source.eps:  # @epsP: a random action now and then
             return int(self.rng.integers(len(self._values)))
+        if self._track is not None and (a := self._track.choose(self._cmap)) is not None:
+            return a
         if self._loops is not None:
             return self._loops.choose(view_signature(observation["rgb"], self._cmap), self._values, self.rng)
         return int(np.argmax(self._values))
