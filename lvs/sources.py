@@ -156,6 +156,7 @@ class CorrespondenceSource:
     hold: bool = False  # a map with no valid pixel is replaced by the episode's last map that had one
     unloop: float = 0.0  # > 0: on a view within this tolerance of an earlier one the policy takes its best action not yet taken there (train.policy.LoopBreaker)
     eps: float = 0.0  # the policy takes a random action with this probability (seeded per episode): it breaks limit cycles
+    align: bool = False  # object goals: rotate in place to put a target seen at the crop's size in its place (train.policy.Aligner)
     track: bool = False  # with the target out of view, turn toward where it was last seen (train.policy.BearingTracker)
 
     def __post_init__(self):
@@ -206,6 +207,8 @@ class CorrespondenceSource:
                     src.hold = True
                 elif o == "track":
                     src.track = True
+                elif o == "align":
+                    src.align = True
                 elif o.startswith("unloop") and float(o[6:] or 1) > 0:
                     src.unloop = float(o[6:] or 1)
                 elif o.startswith("valid") and 0 < float(o[5:]) < 1:
@@ -215,7 +218,7 @@ class CorrespondenceSource:
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @track, @mirror, @unloop[T] (T > 0) or @epsP (0 < P < 1)") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @track, @align, @mirror, @unloop[T] (T > 0) or @epsP (0 < P < 1)") from None
         return src
 
     @property
@@ -235,6 +238,8 @@ class CorrespondenceSource:
             parts.append("hold")
         if self.track:
             parts.append("track")
+        if self.align:
+            parts.append("align")
         if self.unloop:
             parts.append("unloop" if self.unloop == 1 else f"unloop{self.unloop:g}")
         if self.eps:

@@ -500,5 +500,5 @@ def test_track_turns_toward_where_the_target_was_last_seen(tmp_path):
     pol.reset(type("E", (), {"start_pose": pose})())
     assert pol._track.bearing is None  # a new episode forgets it
     save_model(build_model(ModelConfig(name="siamese", resolution=64)).eval(), tmp_path / "rgb")
-    with pytest.raises(UserError, match="@track needs a policy that reads a correspondence map"):
+    with pytest.raises(UserError, match="@track and @align need a policy that reads a correspondence map"):
         PolicyController.from_run(tmp_path / "rgb", CorrespondenceSource.parse(["track"]))

@@ -235,3 +235,44 @@ def test_task_success_is_each_goals_own_success():
     assert s["task_success_rate"] == 0.5 and s["object_success_rate"] == 0.5 and s["success_rate"] == 0.5
     assert summarize(recs[2:3])["task_success_rate"] == 1.0 and summarize(recs[2:3])["success_rate"] == 0.0
     assert "task_success_rate" not in summarize(recs[:2])  # view goals only: success_rate chooses
+
+
+def test_align_rotates_in_place_to_frame_a_target_seen_at_the_crops_size(object_env, tmp_path):
+    """@align: from the crop's own position, turned 20 degrees off so the target is framed at the
+    right size but off its place, the policy's first step is an in-place rotation by those 20
+    degrees back (read from the map's matches and the camera model), and that step reaches the
+    object in the real env. Where the box is right, or for a view goal, the policy acts."""
+    import math
+
+    import torch
+
+    from lvs.controllers import Motion
+    from lvs.sources import CorrespondenceSource
+    from train.models import ModelConfig, build_model, save_model
+    from train.policy import PolicyController
+
+    torch.manual_seed(0)
+    save_model(build_model(ModelConfig(name="lvs", resolution=64)).eval(), tmp_path / "m")
+    pol = PolicyController.from_run(tmp_path / "m", CorrespondenceSource.parse(["align"]))
+    assert pol.name == "m@align"
+    rng, tried = np.random.default_rng(3), 0
+    while True:
+        tried += 1
+        assert tried < 20, "no sampled crop of this scene stayed in view when turned 20 degrees"
+        d = object_env.sample_episode(rng).to_dict()
+        x0, _, x1, _ = d["extra"]["goal_box"]
+        off = math.radians(20) * (1 if (x0 + x1) / 2 > 32 else -1)  # turn so the target moves toward the centre
+        g = d["goal_pose"]
+        d["start_pose"] = [g[0], g[1], g[2] - off]
+        obs, info = object_env.reset(options={"episode": d})
+        o = object_env.object_outcome()
+        if x1 - x0 < 40 and not o["object_success"] and abs(o["object_size_ratio"] - 1) < 0.1:
+            break
+    pol.reset(object_env.episode)
+    step = pol.act(obs, info)
+    assert isinstance(step, Motion) and step.forward == 0.0 and step.heading_offset == pytest.approx(off, abs=math.radians(4))
+    _, _, terminated, _, info = object_env.step_motion(step.forward, step.heading_offset)
+    assert terminated and info["object_success"]
+    obs, info = object_env.reset(options={"episode": {**d, "start_pose": g}})  # already framed: the policy's own action
+    assert pol.act(obs, info) == int(np.argmax(pol.explain().values))
+    assert pol.act(obs, {k: v for k, v in info.items() if k != "goal_box"}) in range(7)  # no crop (a view goal): never a Motion

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lvs.controllers import Explanation
+from lvs.controllers import Explanation, Motion
 from lvs.sources import CorrespondenceSource
 
 
@@ -79,11 +79,43 @@ class BearingTracker:
             return None
         return None if self.bearing is None else nearest_action(self.bearing)
 
-    def turned(self, action: int) -> None:
-        from lvs.geometry import HEADING_OFFSETS, wrap
+    def turned(self, offset: float) -> None:
+        """The robot turned by ``offset`` (radians, counter-clockwise)."""
+        from lvs.geometry import wrap
 
         if self.bearing is not None:
-            self.bearing = wrap(self.bearing - HEADING_OFFSETS[int(action)])
+            self.bearing = wrap(self.bearing - offset)
+
+
+class Aligner:
+    """``@align``, for an object goal: where the map's matches show the target at the crop's apparent
+    size (the spread of the matched pixels against that of their goal positions, within the reach
+    tolerance ``lvs.objects.REACH_SIZE``) but off its place, rotate in place by the mean angle
+    between each matched pixel and its goal position (camera model): a continuous ``Motion`` outside
+    the 7 actions, as IBVS's continuous execution. Every action also moves 0.1 m, and the smallest
+    turn, 12 degrees, shifts a 128-px view by 14 px, more than a small crop's IoU allows. An episode
+    still running is not yet framed, so no IoU test is needed. Anywhere else, and for view goals
+    (no crop), the policy acts."""
+
+    def __init__(self, resolution: int):
+        from lvs.camera import renderer_intrinsics
+
+        self.K = renderer_intrinsics(resolution)
+
+    def choose(self, cmap: np.ndarray, goal_box) -> "Motion | None":
+        from lvs.objects import REACH_SIZE
+
+        cmap = np.asarray(cmap)
+        v, u = np.nonzero(cmap[..., 2] > 0)
+        if goal_box is None or u.size < 2:
+            return None
+        tu, tv = u + cmap[v, u, 0], v + cmap[v, u, 1]  # where each matched pixel is in the goal view
+        spread = lambda x, y: float(np.sqrt(x.std() * y.std()))  # noqa: E731
+        if not spread(tu, tv) > 0 or abs(spread(u, v) / spread(tu, tv) - 1.0) > REACH_SIZE:
+            return None
+        bearing = lambda x: -np.arctan((x - self.K.cx) / self.K.fx)  # noqa: E731  counter-clockwise, as the actions
+        turn = float(np.mean(bearing(u) - bearing(tu)))
+        return Motion(0.0, turn) if abs(turn) > 0.5 / self.K.fx else None
 
 
 class PolicyController:
@@ -96,11 +128,12 @@ class PolicyController:
         self._cmap = None
         self._prev = None
         self._loops = LoopBreaker(self.source.unloop) if self.source.unloop else None
-        if self.source.track and "correspondence" not in self.cfg.inputs:
+        if (self.source.track or self.source.align) and "correspondence" not in self.cfg.inputs:
             from lvs.errors import UserError
 
-            raise UserError(f"@track needs a policy that reads a correspondence map (an lvs model); this one reads {', '.join(self.cfg.inputs)}")
+            raise UserError(f"@track and @align need a policy that reads a correspondence map (an lvs model); this one reads {', '.join(self.cfg.inputs)}")
         self._track = BearingTracker(self.cfg.resolution) if self.source.track else None
+        self._align = Aligner(self.cfg.resolution) if self.source.align else None
         from train.inputs import HeldMap
 
         self._held = HeldMap() if "held_correspondence" in self.cfg.inputs else None  # --memory models
@@ -132,7 +165,7 @@ class PolicyController:
         self.source.reset()
         self.rng = np.random.default_rng([self.seed, *[int(abs(x) * 1000) for x in episode.start_pose]])
 
-    def act(self, observation: dict, info: dict) -> int:
+    def act(self, observation: dict, info: dict) -> "int | Motion":
         import torch
 
         from train.inputs import mirror_average, observation_inputs, to_tensors
@@ -144,12 +177,16 @@ class PolicyController:
         with torch.no_grad():
             out = mirror_average(self.net, views, self.cfg) if self.source.mirror else self.net(*views)
         self._values = out[0].float().cpu().numpy().astype(np.float32)
-        action = self._choose(observation)
+        action = self._choose(observation, info)
         if self._track is not None:
-            self._track.turned(action)
+            from lvs.geometry import HEADING_OFFSETS
+
+            self._track.turned(action.heading_offset if isinstance(action, Motion) else HEADING_OFFSETS[action])
         return action
 
-    def _choose(self, observation: dict) -> int:
+    def _choose(self, observation: dict, info: dict) -> "int | Motion":
+        if self._align is not None and (m := self._align.choose(self._cmap, info.get("goal_box"))) is not None:
+            return m
         if self.source.eps and self.rng.random() < self.source.eps:  # @epsP: a random action now and then
             return int(self.rng.integers(len(self._values)))
         if self._track is not None and (a := self._track.choose(self._cmap)) is not None:

@@ -57,6 +57,7 @@ def object_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
         finetune("lvs-mixed50-ch", seed, "lvs-mixed50-ch", ds["val-mixed50"], "--goal", "mixed", "--crop-share", 0.5)
     wide = [ft("lvs-mixed50-ch", k) / "best" for k in s.seeds]
     loops = [f"{p}@unloop" for p in wide]  # the test-time option chosen on val (eval-objects-ch-val)
+    loops += [f"{p}@align@unloop" for p in wide]  # and in-place alignment on top (session 19), chosen against @unloop on val-object
     steps.append(("eval-objects-ch-val", ["eval", "--dataset", ds["val-mixed50"], "--out", ev / "objects-ch-val", *method_args(wide), *method_args(loops),
                                           *method_args(f"{p}@eps0.05" for p in wide)]))
     steps.append(("eval-objects-ch-val-object", ["eval", "--dataset", ds["val-object"], "--out", ev / "objects-ch-val-object",
