@@ -66,11 +66,12 @@ def demo(
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
     typer.echo("[demo] object goals: the target is a furniture piece's crop (the goal view black outside its box; README), "
                "8 test episodes on a textured scene; the policy was trained on view goals only (@unloop: on a view it saw "
-               "before, it takes its best action not yet taken there)")
+               "before, it takes its best action not yet taken there; @align: where it sees the target at the crop's size but "
+               "off its place, it rotates in place to put it there)")
     obj = out / "test-object-128"
     if not (obj / "meta" / "lvs.json").exists():
         run_datagen(DatagenConfig(out=obj, split="test", episodes=8, seed=0, workers=1, goal="object", scenes=[scene_id("textured", 1000)]))
-    ores = run_eval(EvalConfig(dataset=obj, out=out / "eval-object", methods=["oracle", str(ft_dir), f"{ft_dir}@unloop"], overwrite=True,
+    ores = run_eval(EvalConfig(dataset=obj, out=out / "eval-object", methods=["oracle", str(ft_dir), f"{ft_dir}@unloop", f"{ft_dir}@align@unloop"], overwrite=True,
                               video=1))
     typer.echo(markdown_table(ores), nl=False)
     typer.echo(f"  video: {out / 'eval-object' / 'videos'} (another test set, so not on the page below: a page reports one test set)")
