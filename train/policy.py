@@ -52,6 +52,12 @@ class LoopBreaker:
         return a
 
 
+def column_bearing(u, K) -> np.ndarray:
+    """The bearing of image column ``u`` (radians, counter-clockwise as the actions' heading offsets:
+    the camera's x axis points right, so a column right of centre is a clockwise bearing)."""
+    return -np.arctan((np.asarray(u, dtype=np.float64) - K.cx) / K.fx)
+
+
 class BearingTracker:
     """``@track``: where the map has no valid pixel (the target is out of view) the policy has nothing
     to act on; a memory-less one then takes a fixed turn and circles. This instead turns toward where
@@ -74,8 +80,8 @@ class BearingTracker:
         from lvs.geometry import nearest_action
 
         cols = np.nonzero(np.asarray(cmap)[..., 2] > 0)[1]
-        if cols.size:  # in view: camera x points right, so a target right of centre is a clockwise bearing
-            self.bearing = -float(np.arctan((cols.mean() - self.K.cx) / self.K.fx))
+        if cols.size:  # in view
+            self.bearing = float(column_bearing(cols.mean(), self.K))
             return None
         return None if self.bearing is None else nearest_action(self.bearing)
 
@@ -113,8 +119,7 @@ class Aligner:
         spread = lambda x, y: float(np.sqrt(x.std() * y.std()))  # noqa: E731
         if not spread(tu, tv) > 0 or abs(spread(u, v) / spread(tu, tv) - 1.0) > REACH_SIZE:
             return None
-        bearing = lambda x: -np.arctan((x - self.K.cx) / self.K.fx)  # noqa: E731  counter-clockwise, as the actions
-        turn = float(np.mean(bearing(u) - bearing(tu)))
+        turn = float(np.mean(column_bearing(u, self.K) - column_bearing(tu, self.K)))
         return Motion(0.0, turn) if abs(turn) > 0.5 / self.K.fx else None
 
 
