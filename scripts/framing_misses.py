@@ -14,16 +14,14 @@ import numpy as np
 from lvs.dataset import load_episodes
 from lvs.env import ServoNavEnv
 from lvs.objects import REACH_IOU, REACH_SIZE
+from eval.methods import make_controller
 from lvs.rollout import run_episode
-from lvs.sources import CorrespondenceSource
-from train.policy import PolicyController
 
 
 def main(dataset: str, method: str, n: int) -> None:
     eset = load_episodes(dataset, None)
     env = ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps)
-    run, *opts = method.split("@")
-    ctrl = PolicyController.from_run(run, CorrespondenceSource.parse(opts))
+    ctrl = make_controller(method, eset.resolution)  # the same method strings as lvs eval
     rows = []
     for ep in [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]:
         trace = []

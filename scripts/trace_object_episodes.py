@@ -5,7 +5,7 @@ pixels of the map the policy saw are valid (0: the object is out of view) and th
 
 prints the share of steps with an empty map in reached and failed episodes, how the failures end
 (collision, timeout) and the last 16 steps of each failure as `valid-pixels:action` (`*`: not the argmax, a step
-taken by ``@unloop`` or ``@eps``)."""
+taken by ``@unloop`` or ``@eps``; `rDEG`: an ``@align`` rotation in place)."""
 
 import json
 import sys
@@ -14,22 +14,22 @@ import numpy as np
 
 from lvs.dataset import load_episodes
 from lvs.env import ServoNavEnv
+from eval.methods import make_controller
+from lvs.controllers import Motion
 from lvs.rollout import run_episode
-from lvs.sources import CorrespondenceSource
-from train.policy import PolicyController
 
 
 def main(dataset: str, method: str, n: int, out: str | None = None) -> None:
     eset = load_episodes(dataset, None)
     env = ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps)
-    run, *opts = method.split("@")
-    ctrl = PolicyController.from_run(run, CorrespondenceSource.parse(opts))
+    ctrl = make_controller(method, eset.resolution)  # the same method strings as lvs eval
     episodes = []
     for ep in [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]:
         trace = []
         def hook(obs, info, a, *rest):
-            x = ctrl.explain()  # "*": the action is not the argmax (an @unloop or @eps step)
-            trace.append((int((x.correspondence[..., 2] > 0).sum()), f"{int(a)}{'' if int(a) == int(np.argmax(x.values)) else '*'}"))
+            x = ctrl.explain()  # "*": the action is not the argmax (an @unloop or @eps step); "rDEG": an @align rotation in place
+            step = f"r{np.degrees(a.heading_offset):+.0f}" if isinstance(a, Motion) else f"{int(a)}{'' if int(a) == int(np.argmax(x.values)) else '*'}"
+            trace.append((int((x.correspondence[..., 2] > 0).sum()), step))
 
         rec = run_episode(env, ctrl, ep, hook)
         episodes.append({"reached": bool(rec.object_success), "collision": rec.collision, "trace": trace})
