@@ -11,19 +11,15 @@ import sys
 
 import numpy as np
 
-from lvs.dataset import load_episodes
-from lvs.env import ServoNavEnv
 from lvs.objects import REACH_IOU, REACH_SIZE
-from eval.methods import make_controller
 from lvs.rollout import run_episode
+from trace_object_episodes import object_episodes  # scripts/, beside this file
 
 
 def main(dataset: str, method: str, n: int) -> None:
-    eset = load_episodes(dataset, None)
-    env = ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps)
-    ctrl = make_controller(method, eset.resolution)  # the same method strings as lvs eval
+    eset, env, ctrl, eps = object_episodes(dataset, method, n)
     rows = []
-    for ep in [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]:
+    for ep in eps:
         trace = []
         rec = run_episode(env, ctrl, ep, lambda *a: trace.append(env.object_outcome()))
         x0, y0, x1, y1 = ep.extra["goal_box"]

@@ -19,12 +19,19 @@ from lvs.controllers import Motion
 from lvs.rollout import run_episode
 
 
-def main(dataset: str, method: str, n: int, out: str | None = None) -> None:
+def object_episodes(dataset: str, method: str, n: int):
+    """(episode set, env, controller, the first ``n`` object-goal episodes) of ``dataset`` and the
+    ``lvs eval`` method string ``method``: what the object-goal diagnostics run."""
     eset = load_episodes(dataset, None)
     env = ServoNavEnv(scenes=eset.scenes, resolution=eset.resolution, max_steps=eset.max_steps)
     ctrl = make_controller(method, eset.resolution)  # the same method strings as lvs eval
+    return eset, env, ctrl, [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]
+
+
+def main(dataset: str, method: str, n: int, out: str | None = None) -> None:
+    eset, env, ctrl, eps = object_episodes(dataset, method, n)
     episodes = []
-    for ep in [e for e in eset.episodes if e.extra.get("goal_object") is not None][:n]:
+    for ep in eps:
         trace = []
         def hook(obs, info, a, *rest):
             x = ctrl.explain()  # "*": the action is not the argmax (an @unloop or @eps step); "rDEG": an @align rotation in place
