@@ -49,6 +49,11 @@ class CorrConfig:
     """Attention heads."""
     radius: int = 3
     """Radius of the local correlation window of the refinement, in 1/4-resolution pixels."""
+    dustbin: bool = True
+    """A learned no-match score beside the goal positions in the global softmax (SuperGlue's
+    dustbin): a pixel with no co-visible match can say so instead of spreading its probability, and
+    that probability is one more input of the co-visibility head. Runs saved before it existed read
+    as False."""
     name: str = "corr"
 
     def __post_init__(self):
@@ -64,7 +69,7 @@ class CorrConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "CorrConfig":
-        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+        return cls(**{"dustbin": False, **{k: v for k, v in d.items() if k in cls.__dataclass_fields__}})
 
 
 def _modules():
@@ -122,9 +127,11 @@ def _modules():
             self.layers = nn.ModuleList(Layer(d, cfg.heads) for _ in range(cfg.layers))
             self.proj4 = nn.Conv2d(d // 2, d // 2, 1)
             k = (2 * r + 1) ** 2
-            self.refine = nn.Sequential(nn.Conv2d(k + 2 + d // 2 + 2, 48, 3, 1, 1), nn.ReLU(inplace=True),
+            self.refine = nn.Sequential(nn.Conv2d(k + 2 + d // 2 + 2 + int(cfg.dustbin), 48, 3, 1, 1), nn.ReLU(inplace=True),
                                         nn.Conv2d(48, 48, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(48, 3, 3, 1, 1))
             dy, dx = torch.meshgrid(torch.arange(-r, r + 1.0), torch.arange(-r, r + 1.0), indexing="ij")
+            if cfg.dustbin:
+                self.bin_score = nn.Parameter(torch.tensor(1.0))
             self.register_buffer("window", torch.stack([dx.flatten(), dy.flatten()], 1), persistent=False)  # (k, 2)
 
         @staticmethod
@@ -146,7 +153,8 @@ def _modules():
         def match(self, cur, goal):
             """Offsets and validity from the backbone features of the current and goal images.
             Returns a dict: ``coarse`` (B, 2, R/8, R/8) and ``flow`` (B, 2, R/4, R/4) offsets in
-            pixels of the full image, ``valid_logit`` (B, 1, R/4, R/4)."""
+            pixels of the full image, ``valid_logit`` (B, 1, R/4, R/4) and ``match_logp`` (B, hw,
+            hw [+ 1 for the dustbin]), the log-probabilities of the global match at 1/8."""
             (c4, c8), (g4, g8) = cur, goal
             b, d, h, w = c8.shape
             s8 = self.cfg.resolution / w
@@ -156,11 +164,17 @@ def _modules():
             for layer in self.layers:
                 x, y = layer(x, y), layer(y, x)
             # global match: expected goal position under the softmax of the correlation
-            prob = torch.softmax(x @ y.transpose(1, 2) / math.sqrt(d), -1)  # (B, hw, hw)
+            scores = x @ y.transpose(1, 2) / math.sqrt(d)  # (B, hw, hw)
+            if self.cfg.dustbin:
+                scores = torch.cat([scores, self.bin_score.expand(b, h * w, 1).to(scores.dtype)], -1)
+            logp = torch.log_softmax(scores, -1)
+            prob = logp.exp()[..., : h * w]
+            nomatch = 1.0 - prob.sum(-1)  # the dustbin's share (0 without one)
+            conf = prob.max(-1).values.reshape(b, 1, h, w)
+            prob = prob / prob.sum(-1, keepdim=True).clamp_min(1e-6)
             grid = torch.stack(torch.meshgrid(torch.arange(w, device=c8.device, dtype=x.dtype),
                                               torch.arange(h, device=c8.device, dtype=x.dtype), indexing="xy"), -1).reshape(-1, 2)
             coarse = (prob @ grid - grid).transpose(1, 2).reshape(b, 2, h, w) * s8
-            conf = prob.max(-1).values.reshape(b, 1, h, w)
             # refinement at 1/4: local correlation around the upsampled coarse target
             h4, w4 = c4.shape[-2:]
             s4 = self.cfg.resolution / w4
@@ -178,12 +192,15 @@ def _modules():
                                1) / math.sqrt(f1.shape[1])  # (B, k, h4, w4)
             conf4 = Fn.interpolate(conf, size=(h4, w4), mode="bilinear", align_corners=False)
             inside = ((tgt[..., 0] >= -0.5) & (tgt[..., 0] < w4 - 0.5) & (tgt[..., 1] >= -0.5) & (tgt[..., 1] < h4 - 0.5))
-            feats = torch.cat([cost, up / self.cfg.resolution, f1, conf4, inside[:, None].to(up.dtype)], 1)
+            feats = [cost, up / self.cfg.resolution, f1, conf4, inside[:, None].to(up.dtype)]
+            if self.cfg.dustbin:
+                feats.append(Fn.interpolate(nomatch.reshape(b, 1, h, w), size=(h4, w4), mode="bilinear", align_corners=False))
+            feats = torch.cat(feats, 1)
             p = torch.softmax(cost, 1)  # soft-argmax in the window
             delta = torch.stack([(p * self.window[:, i, None, None]).sum(1) for i in (0, 1)], 1)
             out = self.refine(feats)
             flow = up + (delta + out[:, :2]) * s4
-            return {"coarse": coarse, "flow": flow, "valid_logit": out[:, 2:3]}
+            return {"coarse": coarse, "flow": flow, "valid_logit": out[:, 2:3], "match_logp": logp}
 
         def forward(self, cur_img, goal_img):
             b = cur_img.shape[0]

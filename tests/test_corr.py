@@ -195,3 +195,40 @@ def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets,
     assert json.loads((ft / "best" / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
     r = cli("pretrain", "--dataset", train, "--model", "siamese", "--corr", corr_run, "--out", tmp_path / "s")
     assert r.returncode == 2 and "--corr applies to --model lvs" in r.stderr and not (tmp_path / "s").exists()
+
+
+def test_match_targets_point_at_the_goal_cell_of_the_pooled_gt_offset(tiny_datasets):
+    from train.corrtrain import match_targets
+
+    data = TrainData.load(tiny_datasets[0])
+    gt = torch.from_numpy(data.corr[:16].astype(np.float32)).permute(0, 3, 1, 2)
+    cells = data.resolution // 8
+    idx, has = match_targets(gt, cells)
+    assert idx.shape == (16, cells * cells) and has.any() and (~has).any()
+    assert (idx[~has] == cells * cells).all() and (idx[has] < cells * cells).all()
+    # the target cell's centre minus the cell's own is the pooled GT offset, to within half a cell
+    pg = torch.from_numpy(pooled(data.corr[:16].astype(np.float32), cells)).reshape(16, -1, 3)
+    mean = pg[..., :2] / pg[..., 2:3].clamp_min(1e-6)  # the mean offset over the cell's valid pixels
+    own = torch.arange(cells * cells)
+    d = torch.stack([(idx % cells - own % cells), (idx // cells - own // cells)], -1).float() * 8
+    err = (d - mean).abs()[has]
+    assert err.max() <= 4.0 + 1e-4
+
+
+def test_the_match_term_trains_the_global_match_and_the_dustbin(tiny_datasets):
+    data = TrainData.load(tiny_datasets[0])
+    torch.manual_seed(0)
+    net = build(CorrConfig(resolution=data.resolution, dustbin=True))
+    idx = np.arange(0, len(data), max(1, len(data) // 8))[:8]
+    cur, goal, gt = batch(data, idx, None, "cpu")
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    nll = []
+    for _ in range(40):
+        terms = loss_terms(net(cur, goal), gt, 5.0, 1.0)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        nll.append(terms["match_nll"].item())
+    assert np.mean(nll[-5:]) < 0.7 * np.mean(nll[:3])
+    # runs saved before the dustbin existed load without one
+    assert CorrConfig.from_dict({"resolution": 64}).dustbin is False

@@ -43,6 +43,10 @@ class CorrTrainConfig:
     """AdamW peak learning rate (linear warm-up over 100 steps, then cosine decay to 0)."""
     valid_weight: float = 5.0
     """Weight of the co-visibility cross-entropy beside the end-point error (px)."""
+    match_weight: float = 1.0
+    """Weight of the cross-entropy of the global match at 1/8 against the GT goal cell of each
+    current cell (or the dustbin where it has no co-visible match), as LoFTR supervises its coarse
+    level: a direct signal for the match beside the end-point error of its expectation."""
     val: Path | None = None
     """A val-split dataset for validation (a test split is refused)."""
     val_pairs: int = 256
@@ -65,8 +69,8 @@ class CorrTrainConfig:
         self.dataset, self.out = Path(self.dataset), Path(self.out)
         self.val = Path(self.val) if self.val else None
         positive(self, "steps", "batch_size", "val_pairs", "eval_every", "checkpoint_every")
-        if not (self.lr > 0 and self.valid_weight >= 0):
-            raise UserError("need --lr > 0 and --valid-weight >= 0")
+        if not (self.lr > 0 and self.valid_weight >= 0 and self.match_weight >= 0):
+            raise UserError("need --lr > 0, --valid-weight >= 0 and --match-weight >= 0")
         check_device(self.device)
         meta = dataset_meta(self.dataset)
         res = int(meta["resolution"])
@@ -121,7 +125,27 @@ def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str):
     return cur.to(device), goal.to(device), gt.to(device)
 
 
-def loss_terms(out: dict, gt, valid_weight: float) -> dict:
+def match_targets(gt, cells: int):
+    """The GT goal cell (row-major index over ``cells`` x ``cells``) of every current cell at 1/8
+    of a (B, 3, R, R) GT map, and whether it has one: at least half its pixels co-visible, and the
+    mean goal position of those pixels inside the goal image. Cells without one get index
+    ``cells**2`` (the dustbin)."""
+    import torch
+    import torch.nn.functional as Fn
+
+    r = gt.shape[-1]
+    s = r // cells
+    frac = Fn.avg_pool2d(gt[:, 2:3], s)  # (B, 1, c, c)
+    mean = Fn.avg_pool2d(gt[:, :2] * gt[:, 2:3], s) / frac.clamp_min(1e-6)
+    centre = (torch.arange(cells, device=gt.device, dtype=gt.dtype) + 0.5) * s - 0.5
+    gx = torch.floor((centre[None, None, :] + mean[:, 0] + 0.5) / s).long()
+    gy = torch.floor((centre[None, :, None] + mean[:, 1] + 0.5) / s).long()
+    has = (frac[:, 0] >= 0.5) & (gx >= 0) & (gx < cells) & (gy >= 0) & (gy < cells)
+    idx = torch.where(has, gy.clamp(0, cells - 1) * cells + gx.clamp(0, cells - 1), torch.full_like(gx, cells * cells))
+    return idx.flatten(1), has.flatten(1)
+
+
+def loss_terms(out: dict, gt, valid_weight: float, match_weight: float = 0.0) -> dict:
     import torch
     import torch.nn.functional as Fn
 
@@ -136,7 +160,17 @@ def loss_terms(out: dict, gt, valid_weight: float) -> dict:
     logit = Fn.interpolate(out["valid_logit"], size=(r, r), mode="bilinear", align_corners=False)
     fine, coarse = epe(out["flow"]), epe(out["coarse"])
     bce = Fn.binary_cross_entropy_with_logits(logit, valid)
-    return {"loss": fine + 0.5 * coarse + valid_weight * bce, "epe": fine, "epe_coarse": coarse, "bce": bce}
+    terms = {"loss": fine + 0.5 * coarse + valid_weight * bce, "epe": fine, "epe_coarse": coarse, "bce": bce}
+    if match_weight > 0:
+        logp = out["match_logp"]
+        idx, has = match_targets(gt, out["coarse"].shape[-1])
+        if logp.shape[-1] > idx.shape[1]:  # a dustbin: every cell has a target
+            nll = -logp.gather(2, idx[..., None])[..., 0].mean()
+        else:  # no dustbin: only cells with a match
+            nll = -(logp.gather(2, idx.clamp_max(logp.shape[-1] - 1)[..., None])[..., 0] * has).sum() / has.sum().clamp_min(1)
+        terms["loss"] = terms["loss"] + match_weight * nll
+        terms["match_nll"] = nll
+    return terms
 
 
 def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -> dict:
@@ -196,7 +230,7 @@ def run(cfg: CorrTrainConfig) -> Path:
             rng = np.random.default_rng([cfg.seed, step])  # the batch of step s is fixed: resume-exact
             idx = rng.choice(len(data), size=cfg.batch_size, replace=False)
             cur, goal, gt = batch(data, idx, rng if cfg.augment else None, cfg.device)
-            terms = loss_terms(net(cur, goal), gt, cfg.valid_weight)
+            terms = loss_terms(net(cur, goal), gt, cfg.valid_weight, cfg.match_weight)
             loss = terms["loss"]
             if not math.isfinite(loss.item()):
                 raise Diverged(f"loss became {loss.item()} at step {step + 1}; the last checkpoint in {run_dir} is kept")

@@ -23,6 +23,7 @@ from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
+from lvs.corrnet import CorrConfig as CM
 from lvs.cli.helptext import BACKEND_HELP, BENCH_HELP, RAY_ADDRESS_HELP
 from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
@@ -144,6 +145,10 @@ def pretrain(
     head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
     head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
     corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
+    corr_dim: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "dim"))] = CM.dim,
+    corr_layers: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "layers"))] = CM.layers,
+    dustbin: Annotated[bool, typer.Option(help="--model corr: " + doc(CM, "dustbin"))] = CM.dustbin,
+    match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
@@ -152,7 +157,8 @@ def pretrain(
 
         typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=pick(steps, C.steps), batch_size=pick(batch_size, C.batch_size),
                                   lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
-                                  checkpoint_every=checkpoint_every))))
+                                  checkpoint_every=checkpoint_every, match_weight=match_weight,
+                                  model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin)))))
         return
     steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
     mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, memory=memory or None, head_hidden=head_hidden,
