@@ -59,6 +59,8 @@ class DatagenConfig:
     crop_share: float | None = None  # mixed: this share of crop goals, each on a furnished scene (the env draws the scenes)
     backend: str = "local"  # local (process pool) | ray (Ray tasks, lvs.backend): the same data either way
     ray_address: str | None = None
+    driver: str | None = None  # a controller (lvs eval's method syntax) that drives the recorded rollouts; the oracle labels each state
+    driver_factory: str | None = None  # "module:function" building it from (method, resolution); set by the CLI layer
 
     def __post_init__(self):
         self.out = Path(self.out)
@@ -94,6 +96,18 @@ class DatagenConfig:
                             "give --scene of textured scenes, or --goal mixed to give view goals there")
         if why := crop_share_problem(self.goal, self.crop_share, {sid: load_scene(sid) for sid in self.scenes}, cli=True):
             raise UserError(why)
+        if self.driver is not None:
+            self.make_driver()  # a bad method string fails here, before any episode
+
+    def make_driver(self):
+        """The ``--driver`` controller, built by ``driver_factory`` (the CLI passes lvs eval's
+        method parser, so that datagen does not import the layers above it)."""
+        import importlib
+
+        if not self.driver_factory:
+            raise UserError("--driver needs a driver_factory ('module:function'); the lvs CLI sets it")
+        mod, fn = self.driver_factory.split(":")
+        return getattr(importlib.import_module(mod), fn)(self.driver, self.resolution)
 
     def identity(self) -> dict:
         """What defines the data: two runs with the same identity write the same episodes."""
@@ -108,6 +122,7 @@ class DatagenConfig:
             "version": __version__,
             **({"goal": self.goal} if self.goal != "view" else {}),  # view datasets keep their older identity
             **({"crop_share": self.crop_share} if self.crop_share is not None else {}),
+            **({"driver": self.driver} if self.driver is not None else {}),
         }
 
     @property
@@ -129,8 +144,29 @@ def episode_rng(seed: int, split: str, index: int) -> np.random.Generator:
 # --------------------------------------------------------------------------- one episode
 
 
-def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
-    """Sample episode ``index`` (overlap and oracle checks) and return (episode, frames, rejections)."""
+def _frame(cfg: DatagenConfig, obs: dict, info: dict, action: int, values, reward: float, done: bool, success: bool) -> dict:
+    return {
+        F.RGB: obs["rgb"],
+        F.GOAL_RGB: obs["goal_rgb"],
+        F.DEPTH: obs["depth"][..., None],
+        F.GOAL_DEPTH: obs["goal_depth"][..., None],
+        F.CORRESPONDENCE: obs["correspondence"].astype(np.float16),
+        F.STATE: np.asarray(info["pose"], dtype=np.float32),
+        F.GOAL_POSE: np.asarray(info["goal"], dtype=np.float32),
+        F.ORACLE_VALUES: np.asarray(values, dtype=np.float32),
+        F.ACTION: np.array([action], dtype=np.int64),
+        F.REWARD: np.array([reward], dtype=np.float32),
+        F.DONE: np.array([done], dtype=bool),
+        F.SUCCESS: np.array([success], dtype=bool),
+        **(F.goal_frame(info) if cfg.goal != "view" else {}),
+    }
+
+
+def generate_episode(env, oracle, cfg: DatagenConfig, index: int, driver=None):
+    """Sample episode ``index`` (overlap and oracle checks) and return (episode, frames, rejections).
+    With a ``driver``, the frames are those of the driver's rollout of the accepted pair instead of
+    the oracle's: each still labelled with the oracle's action and values at that state (DAgger's
+    data: the states a learned controller visits, the expert's labels)."""
     from lvs.rollout import run_episode
 
     rng = episode_rng(cfg.seed, cfg.split, index)
@@ -143,28 +179,20 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
         frames: list[dict] = []
 
         def on_step(obs, info, action, reward, terminated, truncated, next_info, controller):
-            frames.append(
-                {
-                    F.RGB: obs["rgb"],
-                    F.GOAL_RGB: obs["goal_rgb"],
-                    F.DEPTH: obs["depth"][..., None],
-                    F.GOAL_DEPTH: obs["goal_depth"][..., None],
-                    F.CORRESPONDENCE: obs["correspondence"].astype(np.float16),
-                    F.STATE: np.asarray(info["pose"], dtype=np.float32),
-                    F.GOAL_POSE: np.asarray(info["goal"], dtype=np.float32),
-                    F.ORACLE_VALUES: np.asarray(controller.explain().values, dtype=np.float32),
-                    F.ACTION: np.array([action], dtype=np.int64),
-                    F.REWARD: np.array([reward], dtype=np.float32),
-                    F.DONE: np.array([terminated or truncated], dtype=bool),
-                    F.SUCCESS: np.array([next_info["success"]], dtype=bool),
-                    **(F.goal_frame(info) if cfg.goal != "view" else {}),
-                }
-            )
+            frames.append(_frame(cfg, obs, info, action, controller.explain().values, reward, terminated or truncated,
+                                 next_info["success"]))
 
         rec = run_episode(env, oracle, ep, on_step)
         ok = rec.success if rec.object_success is None else rec.object_success  # object goals: the oracle must reach the object
         if ok and rec.steps >= MIN_ORACLE_STEPS:
-            break
+            if driver is None:
+                break
+            driven = _driven_frames(env, oracle, driver, ep, cfg)
+            if len(driven) >= 2:  # LeRobot's per-episode statistics need two frames
+                frames = driven
+                break
+            rejections["driver_too_short"] += 1
+            continue
         rejections["oracle_too_short" if ok else "oracle_collision" if rec.collision else "oracle_timeout"] += 1
     else:
         raise RuntimeError(f"episode {index}: no pair the oracle solves in {MAX_PAIR_TRIES} tries on {scene}")
@@ -175,6 +203,29 @@ def generate_episode(env, oracle, cfg: DatagenConfig, index: int):
     ep.range = range_class(rec.steps)
     ep.d_init = d_polar(ep.start_pose, ep.goal_pose)
     return ep, frames, rejections
+
+
+def _driven_frames(env, oracle, driver, ep, cfg: DatagenConfig) -> list[dict]:
+    """The frames of ``driver``'s rollout of ``ep``; ``action`` and ``next.reward`` are the oracle's
+    at each visited state (the reward its action would earn), ``driver.action`` what was done."""
+    from lvs.controllers import Motion
+    from lvs.geometry import reward_dist_minimize, step_pose
+    from lvs.rollout import run_episode
+
+    frames: list[dict] = []
+    oracle.reset(ep)
+    d_init = d_polar(ep.start_pose, ep.goal_pose)
+
+    def on_step(obs, info, action, reward, terminated, truncated, next_info, controller):
+        best = oracle.act(obs, info)
+        pose, goal = info["pose"], info["goal"]
+        r = reward_dist_minimize(d_polar(pose, goal), d_polar(step_pose(pose, best), goal), d_init)
+        fr = _frame(cfg, obs, info, best, oracle.explain().values, r, terminated or truncated, next_info["success"])
+        fr[F.DRIVER_ACTION] = np.array([-1 if isinstance(action, Motion) else int(action)], dtype=np.int64)
+        frames.append(fr)
+
+    run_episode(env, driver, ep, on_step)
+    return frames
 
 
 # --------------------------------------------------------------------------- shards
@@ -193,10 +244,11 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     env = _worker_env(cfg)
     oracle = Oracle()
+    driver = _worker_driver(cfg)
     ds = LeRobotDataset.create(
         repo_id=f"lvs/{cfg.split}-{shard_name(k)}",
         fps=F.FPS,
-        features=F.dataset_features(cfg.resolution, objects=cfg.goal != "view"),
+        features=F.dataset_features(cfg.resolution, objects=cfg.goal != "view", driven=cfg.driver is not None),
         root=tmp,
         robot_type="lvs-disc",
         use_videos=False,
@@ -206,7 +258,7 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
     timing = {"start": time.time(), "simulate_s": 0.0, "write_s": 0.0, "frames": 0, "pid": os.getpid()}
     for i in cfg.shard_range(k):
         t0 = time.perf_counter()
-        ep, frames, rej = generate_episode(env, oracle, cfg, i)
+        ep, frames, rej = generate_episode(env, oracle, cfg, i, driver)
         t1 = time.perf_counter()
         for fr in frames:
             ds.add_frame({**fr, "task": F.TASK})
@@ -238,6 +290,18 @@ def _worker_env(cfg: DatagenConfig):
         _ENV = ServoNavEnv(scenes=cfg.scenes, resolution=cfg.resolution, max_steps=cfg.max_steps, goal=cfg.goal,
                            crop_share=cfg.crop_share)
     return _ENV
+
+
+_DRIVER = None
+
+
+def _worker_driver(cfg: DatagenConfig):
+    global _DRIVER
+    if cfg.driver is None:
+        return None
+    if _DRIVER is None or _DRIVER[0] != (cfg.driver, cfg.resolution):
+        _DRIVER = ((cfg.driver, cfg.resolution), cfg.make_driver())
+    return _DRIVER[1]
 
 
 # --------------------------------------------------------------------------- run

@@ -11,6 +11,7 @@ STATE = "observation.state"
 GOAL_POSE = "observation.goal_pose"
 ORACLE_VALUES = "observation.oracle_values"
 ACTION = "action"
+DRIVER_ACTION = "driver.action"  # lvs datagen --driver: the action the driver took (``action`` stays the oracle's)
 REWARD = "next.reward"
 DONE = "next.done"
 SUCCESS = "next.success"
@@ -32,9 +33,10 @@ def goal_frame(info: dict) -> dict:
     return {GOAL_BOX: np.asarray(box, dtype=np.int32), GOAL_OBJECT: np.array([-1 if obj is None else obj], dtype=np.int32)}
 
 
-def dataset_features(resolution: int, objects: bool = False) -> dict:
+def dataset_features(resolution: int, objects: bool = False, driven: bool = False) -> dict:
     """LeRobot ``features`` for images stored as (lossless) image files: PNG RGB, TIFF float depth.
-    ``objects``: the datasets of ``--goal object`` / ``mixed`` also carry the goal crop's box and object."""
+    ``objects``: the datasets of ``--goal object`` / ``mixed`` also carry the goal crop's box and object;
+    ``driven``: those of ``--driver`` also carry the action the driver took."""
     n = int(resolution)
     hwc = ["height", "width", "channels"]
     img = {"dtype": "image", "shape": (n, n, 3), "names": hwc}
@@ -54,4 +56,5 @@ def dataset_features(resolution: int, objects: bool = False) -> dict:
         SUCCESS: {"dtype": "bool", "shape": (1,), "names": None},
         **({GOAL_BOX: {"dtype": "int32", "shape": (4,), "names": ["x0", "y0", "x1", "y1"]},
             GOAL_OBJECT: {"dtype": "int32", "shape": (1,), "names": None}} if objects else {}),
+        **({DRIVER_ACTION: {"dtype": "int64", "shape": (1,), "names": ["action_index"]}} if driven else {}),
     }

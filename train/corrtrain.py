@@ -61,6 +61,11 @@ class CorrTrainConfig:
     """Steps between checkpoints."""
     augment: bool = True
     """Mirror and colour augmentation."""
+    extra: list[Path] = field(default_factory=list)
+    """More train-split datasets whose frames join --dataset's, e.g. those of `lvs datagen --driver`
+    (the states a servo driven by an estimate visits, which the oracle's rollouts never reach)."""
+    init: Path | None = None
+    """An estimator run whose weights start this one (its model settings are used)."""
 
     def __post_init__(self):
         from lvs.dataset import check_view_goals, dataset_meta
@@ -78,6 +83,18 @@ class CorrTrainConfig:
             raise UserError(f"--dataset {self.dataset} is a {meta['split']}-split dataset; train the estimator on a train split "
                             "(`lvs datagen --split train`) so that val and test scenes stay unseen")
         check_view_goals(self.dataset, meta, "--dataset", "the correspondence estimator")
+        self.extra = [Path(p) for p in self.extra]
+        for p in self.extra:
+            m = dataset_meta(p)
+            if m["split"] != "train" or int(m["resolution"]) != res:
+                raise UserError(f"--extra-dataset {p} is a {m['split']}-split dataset at {m['resolution']}x{m['resolution']}; "
+                                f"give train-split datasets at {res}x{res}")
+            check_view_goals(p, m, "--extra-dataset", "the correspondence estimator")
+        if self.init is not None:
+            from lvs.corrnet import read_config
+
+            self.init = Path(self.init)
+            self.model = CorrConfig.from_dict(read_config(self.init, "--init")["model"])
         if self.val is not None:
             vmeta = dataset_meta(self.val)
             check_view_goals(self.val, vmeta, "--val", "the correspondence estimator")
@@ -89,6 +106,10 @@ class CorrTrainConfig:
 
     def identity(self) -> dict:
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        d["extra"] = [str(p.resolve()) for p in self.extra]
+        for k in ("extra", "init"):  # runs from before these options keep their identity
+            if not d[k]:
+                d.pop(k)
         for k in ("steps", "out", "device", "eval_every", "checkpoint_every"):
             d.pop(k)
         return d
@@ -191,6 +212,26 @@ def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -
     return finish_errors(acc)
 
 
+@dataclass
+class Frames:
+    """What the estimator reads of a dataset (RGB, goal images, GT maps), for a union of several."""
+    resolution: int
+    rgb: np.ndarray
+    corr: np.ndarray
+    goal_rgb: np.ndarray
+    goal_of: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.rgb)
+
+
+def union(*parts) -> Frames:
+    """One frame table of several datasets (``TrainData`` or ``Frames``)."""
+    offsets = np.cumsum([0] + [len(p.goal_rgb) for p in parts[:-1]])
+    return Frames(parts[0].resolution, np.concatenate([p.rgb for p in parts]), np.concatenate([p.corr for p in parts]),
+                  np.concatenate([p.goal_rgb for p in parts]), np.concatenate([p.goal_of + o for p, o in zip(parts, offsets)]))
+
+
 # --------------------------------------------------------------------------- the loop
 
 
@@ -211,6 +252,13 @@ def run(cfg: CorrTrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     net = build(cfg.model).to(cfg.device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    if cfg.init is not None:
+        from safetensors.torch import load_file
+
+        try:
+            net.load_state_dict(load_file(str(cfg.init / "model.safetensors"), device=cfg.device))
+        except Exception as e:
+            raise UserError(f"--init {cfg.init}: model.safetensors is missing or corrupt ({type(e).__name__})") from None
     checkpoints = Checkpoints(run_dir, "step")
     ck = checkpoints.latest() if resuming else None
     state = checkpoints.load(ck, opt, {"model": net}) if ck is not None else {"step": 0, "best": None}
@@ -218,6 +266,8 @@ def run(cfg: CorrTrainConfig) -> Path:
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict()})
 
     data = TrainData.load(cfg.dataset)
+    if cfg.extra:
+        data = union(data, *[TrainData.load(p) for p in cfg.extra])
     val = TrainData.load(cfg.val) if cfg.val else None
     vframes = None
     if val is not None:

@@ -101,6 +101,7 @@ def datagen(
     crop_share: Annotated[Optional[float], typer.Option(help="With --goal mixed: the share of episodes with a crop goal, each on a furnished scene drawn at random (the others: view goals on any scene). Default: half of the episodes on the furnished scenes, the scenes in turn.")] = None,
     backend: Annotated[str, typer.Option(help="Where shards run: " + BACKEND_HELP)] = "local",
     ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,
+    driver: Annotated[Optional[str], typer.Option(help="Record the rollouts of this controller (lvs eval's --method syntax, e.g. RUN@corr:CORR_RUN@eps0.2) instead of the oracle's, on the same oracle-checked pairs: every frame keeps the oracle's action and values at the visited state as its label (DAgger's data), and driver.action holds what was done.")] = None,
 ) -> None:
     """Sample start/goal pairs (overlap >= 1/256 of the image, oracle must succeed), roll out the oracle and write RGB, depth, correspondence, poses and oracle actions as a LeRobot dataset. Rerun the same command to resume after an interruption."""
     from datagen.generate import DatagenConfig, run
@@ -118,6 +119,7 @@ def datagen(
         scenes=list(scene or []),
         argv=["lvs", *sys.argv[1:]] if sys.argv and sys.argv[0].endswith("lvs") else [],
         goal=goal, crop_share=crop_share, backend=backend, ray_address=ray_address,
+        driver=driver, driver_factory="eval.methods:make_controller" if driver else None,
     )
     path = run(cfg)
     typer.echo(str(path))
@@ -149,6 +151,8 @@ def pretrain(
     corr_layers: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "layers"))] = CM.layers,
     dustbin: Annotated[bool, typer.Option(help="--model corr: " + doc(CM, "dustbin"))] = CM.dustbin,
     match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
+    extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="--model corr (repeatable): " + doc(C, "extra"))] = None,
+    init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init"))] = None,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
@@ -158,7 +162,8 @@ def pretrain(
         typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=pick(steps, C.steps), batch_size=pick(batch_size, C.batch_size),
                                   lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=eval_every,
                                   checkpoint_every=checkpoint_every, match_weight=match_weight,
-                                  model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin)))))
+                                  model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin), extra=list(extra_dataset or []),
+                                  init=init))))
         return
     steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
     mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, memory=memory or None, head_hidden=head_hidden,
