@@ -209,3 +209,24 @@ def finish_errors(acc: list[dict]) -> dict:
             "within_1px": s["within1"] / both, "within_3px": s["within3"] / both, "within_5px": s["within5"] / both,
             "valid_iou": s["inter"] / max(s["union"], 1), "coverage": s["inter"] / max(s["gt_valid"], 1),
             "precision": s["inter"] / max(s["pred_valid"], 1), "pooled16_epe_px": s["pooled_sum"] / max(s["cells"], 1)}
+
+
+def forward_backward(fwd: np.ndarray, bwd: np.ndarray, max_fb_px: float) -> np.ndarray:
+    """The CONTRACTS §2 map of the flow ``fwd`` (current -> goal, H x W x 2 or a map with a valid
+    channel), kept where the flow ``bwd`` (goal -> current), read at the target, returns within
+    ``max_fb_px`` of the start, the target is inside the image, and both maps mark it valid."""
+    h, w = fwd.shape[:2]
+    u = np.arange(w, dtype=np.float32)[None, :] + fwd[..., 0]
+    v = np.arange(h, dtype=np.float32)[:, None] + fwd[..., 1]
+    back = cv2.remap(np.ascontiguousarray(bwd[..., :2]), u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=(1e4, 1e4))
+    fb = np.hypot(fwd[..., 0] + back[..., 0], fwd[..., 1] + back[..., 1])
+    valid = (fb < max_fb_px) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+    if fwd.shape[-1] == 3:  # maps with a valid channel: both ends must be valid
+        bvalid = cv2.remap(np.ascontiguousarray(bwd[..., 2]), u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        valid &= (fwd[..., 2] > 0.5) & (bvalid > 0.5)
+    out = np.zeros((h, w, 3), np.float32)
+    out[..., 0] = np.where(valid, fwd[..., 0], 0)
+    out[..., 1] = np.where(valid, fwd[..., 1], 0)
+    out[..., 2] = valid
+    return out

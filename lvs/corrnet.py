@@ -276,13 +276,21 @@ class Estimator:
             self._goal_key = key
         return self._goal_feat
 
-    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
-        """The (H, W, 3) float32 map current -> goal of one pair of uint8 RGB images."""
+    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0) -> np.ndarray:
+        """The (H, W, 3) float32 map current -> goal of one pair of uint8 RGB images; with ``fb`` > 0
+        a match is kept only where the goal -> current estimate, read at its target, returns within
+        ``fb`` px (``lvs.correspondence.forward_backward``; one more match, no more backbone passes)."""
         torch = self._torch
         with torch.inference_mode():
             g = self._goal(goal_rgb)
             c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
-            return to_map(self.net.match(c, g), rgb.shape[0], self.threshold)[0]
+            fwd = to_map(self.net.match(c, g), rgb.shape[0], self.threshold)[0]
+            if fb <= 0:
+                return fwd
+            bwd = to_map(self.net.match(g, c), rgb.shape[0], self.threshold)[0]
+        from lvs.correspondence import forward_backward
+
+        return forward_backward(fwd, bwd, fb)
 
     def estimate_batch(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) maps of B pairs (no goal caching)."""

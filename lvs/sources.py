@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from lvs.correspondence import add_offset_noise, drop_coverage, smooth
+from lvs.correspondence import add_offset_noise, drop_coverage, forward_backward, smooth
 from lvs.errors import UserError
 
 KEYPOINTS = ("sift", "orb", "akaze")
@@ -82,19 +82,7 @@ def dis_correspondence(rgb: np.ndarray, goal_rgb: np.ndarray, max_fb_px: float =
         _DIS = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     a = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     b = cv2.cvtColor(goal_rgb, cv2.COLOR_RGB2GRAY)
-    fwd = _DIS.calc(a, b, None)
-    bwd = _DIS.calc(b, a, None)
-    h, w = a.shape
-    u = np.arange(w, dtype=np.float32)[None, :] + fwd[..., 0]
-    v = np.arange(h, dtype=np.float32)[:, None] + fwd[..., 1]
-    back = cv2.remap(bwd, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e4, 1e4))
-    fb = np.hypot(fwd[..., 0] + back[..., 0], fwd[..., 1] + back[..., 1])
-    valid = (fb < max_fb_px) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-    out = np.zeros((h, w, 3), np.float32)
-    out[..., 0] = np.where(valid, fwd[..., 0], 0)
-    out[..., 1] = np.where(valid, fwd[..., 1], 0)
-    out[..., 2] = valid
-    return out
+    return forward_backward(_DIS.calc(a, b, None), _DIS.calc(b, a, None), max_fb_px)
 
 
 def densify_matches(cur: np.ndarray, goal: np.ndarray, shape: tuple[int, int], radius_frac: float = 1 / 8) -> np.ndarray:
@@ -158,6 +146,7 @@ class CorrespondenceSource:
     eps: float = 0.0  # the policy takes a random action with this probability (seeded per episode): it breaks limit cycles
     align: bool = False  # object goals: rotate in place to put a target seen at the crop's size in its place (train.policy.Aligner)
     track: bool = False  # with the target out of view, turn toward where it was last seen (train.policy.BearingTracker)
+    fb: float = 0.0  # estimate == "corr", > 0: keep a match only where the goal -> current estimate returns within this many px
 
     def __post_init__(self):
         self._sift: KeypointMatcher | None = None
@@ -213,12 +202,14 @@ class CorrespondenceSource:
                     src.unloop = float(o[6:] or 1)
                 elif o.startswith("valid") and 0 < float(o[5:]) < 1:
                     src.valid = float(o[5:])
+                elif o.startswith("fb") and float(o[2:]) > 0:
+                    src.fb = float(o[2:])
                 elif o.startswith("eps") and 0 < float(o[3:]) < 1:
                     src.eps = float(o[3:])
                 else:
                     raise ValueError(o)
             except ValueError:
-                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @hold, @track, @align, @mirror, @unloop[T] (T > 0) or @epsP (0 < P < 1)") from None
+                raise UserError(f"unknown correspondence option @{o}; use @smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN, @validP (0 < P < 1), @fbPX (PX > 0), @hold, @track, @align, @mirror, @unloop[T] (T > 0) or @epsP (0 < P < 1)") from None
         return src
 
     @property
@@ -234,6 +225,8 @@ class CorrespondenceSource:
             parts.append("mirror")
         if self.valid != 0.5:
             parts.append(f"valid{self.valid:g}")
+        if self.fb:
+            parts.append(f"fb{self.fb:g}")
         if self.hold:
             parts.append("hold")
         if self.track:
@@ -250,7 +243,7 @@ class CorrespondenceSource:
         """The map the policy sees for observation ``obs`` (``rng`` drives the corruptions)."""
         if self.estimate == "corr":
             self.load(obs["rgb"].shape[0])
-            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"])
+            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"], self.fb)
         elif self.estimate == "dis":
             cmap = dis_correspondence(obs["rgb"], obs["goal_rgb"])
         elif self.estimate == "sift":

@@ -65,6 +65,12 @@ def test_map_follows_the_contract_and_goal_caching_changes_nothing(corr_run, tin
     np.testing.assert_allclose(loose[..., :2][kept], maps[..., :2][kept], atol=1e-3)
     with pytest.raises(UserError, match="@validP"):
         CorrespondenceSource.parse(["valid1.5"])
+    # @fbPX: the forward-backward check keeps a subset of the default's matches, with their offsets
+    checked = np.stack([est.estimate(r, g, 2.0) for r, g in zip(rgb, goal)])
+    kept = checked[..., 2] > 0.5
+    assert (maps[..., 2][kept] == 1).all() and kept.sum() < maps[..., 2].sum()
+    np.testing.assert_allclose(checked[..., :2][kept], maps[..., :2][kept], atol=1e-3)
+    assert CorrespondenceSource.parse([f"corr:{corr_run}", "fb3"]).tag.endswith("fb3")
 
 
 def test_training_lowers_the_end_point_error_on_a_fixed_batch(tiny_datasets):

@@ -119,3 +119,21 @@ def test_corruptions():
     sm_noisy = smooth(noisy, 5)
     assert (sm_noisy - cmap)[16:48, 16:48, 0].std() < 0.5 * d.std()
     assert colorize(cmap).shape == (64, 64, 3)
+
+
+def test_forward_backward_keeps_the_matches_that_return():
+    from lvs.correspondence import forward_backward
+
+    h = w = 32
+    fwd = np.zeros((h, w, 3), np.float32)
+    fwd[..., 0], fwd[..., 2] = 5.0, 1.0
+    bwd = np.zeros((h, w, 3), np.float32)
+    bwd[..., 0], bwd[..., 2] = -5.0, 1.0
+    bwd[:8, :, 0] = 3.0  # the top rows' matches do not come back
+    bwd[8:12, :, 2] = 0.0  # and these targets are not valid in the goal -> current map
+    out = forward_backward(fwd, bwd, 1.0)
+    assert out.shape == (h, w, 3) and set(np.unique(out[..., 2])) <= {0.0, 1.0}
+    kept = out[..., 2] > 0
+    assert not kept[:12].any()  # returned 8 px off, or an invalid target
+    assert kept[12:, : w - 5].all() and not kept[:, w - 5 :].any()  # targets inside the image only
+    assert (out[..., 0][kept] == 5).all() and (out[..., :2][~kept] == 0).all()
