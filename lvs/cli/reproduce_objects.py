@@ -65,6 +65,12 @@ def object_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
     steps.append(("eval-objects-ch", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-ch", "--video", 2, *method_args(wide),
                                       *method_args(loops)]))
     steps.append(("eval-objects-ch-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-ch-view", *method_args(wide), *method_args(loops)]))
+    if s.corr_steps:  # images only (session 20): these GT-trained policies on the estimate, options chosen on the view val split
+        c = r / "corr" / "best"
+        est = [f"{p}@corr:{c}" for p in wide]
+        steps.append(("eval-rgb-ch-val", ["eval", "--dataset", ds["val"], "--out", ev / "rgb-ch-val", *method_args(est),
+                                          *method_args(f"{p}@{o}" for o in ("valid0.3", "fb4", "fb8") for p in est)]))
+        steps.append(("eval-rgb-ch", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-ch", "--video", 2, *method_args(est)]))
     for seed in s.seeds:  # a second finetune of each best/ with 3 in 4 crop goals (session 17), chosen against it on val
         finetune("lvs-mixed50-ch-more", seed, ft("lvs-mixed50-ch", seed) / "best", ds["val-mixed50"], "--goal", "mixed",
                  "--crop-share", 0.75, steps_n=s.finetune_steps // 2)
