@@ -49,11 +49,11 @@ class CorrConfig:
     """Attention heads."""
     radius: int = 3
     """Radius of the local correlation window of the refinement, in 1/4-resolution pixels."""
-    dustbin: bool = True
+    dustbin: bool = False
     """A learned no-match score beside the goal positions in the global softmax (SuperGlue's
     dustbin): a pixel with no co-visible match can say so instead of spreading its probability, and
-    that probability is one more input of the co-visibility head. Runs saved before it existed read
-    as False."""
+    that probability is one more input of the co-visibility head (off by default until it wins on
+    val; runs saved before it existed read as off)."""
     name: str = "corr"
 
     def __post_init__(self):

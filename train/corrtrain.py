@@ -43,10 +43,11 @@ class CorrTrainConfig:
     """AdamW peak learning rate (linear warm-up over 100 steps, then cosine decay to 0)."""
     valid_weight: float = 5.0
     """Weight of the co-visibility cross-entropy beside the end-point error (px)."""
-    match_weight: float = 1.0
+    match_weight: float = 0.0
     """Weight of the cross-entropy of the global match at 1/8 against the GT goal cell of each
     current cell (or the dustbin where it has no co-visible match), as LoFTR supervises its coarse
-    level: a direct signal for the match beside the end-point error of its expectation."""
+    level: a direct signal for the match beside the end-point error of its expectation (0, off,
+    by default until it wins on val)."""
     val: Path | None = None
     """A val-split dataset for validation (a test split is refused)."""
     val_pairs: int = 256
@@ -107,9 +108,11 @@ class CorrTrainConfig:
     def identity(self) -> dict:
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
         d["extra"] = [str(p.resolve()) for p in self.extra]
-        for k in ("extra", "init"):  # runs from before these options keep their identity
+        for k in ("extra", "init", "match_weight"):  # runs from before these options keep their identity
             if not d[k]:
                 d.pop(k)
+        if not d["model"]["dustbin"]:
+            d["model"].pop("dustbin")
         for k in ("steps", "out", "device", "eval_every", "checkpoint_every"):
             d.pop(k)
         return d
