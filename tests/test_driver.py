@@ -57,7 +57,7 @@ def test_a_bad_driver_is_one_line_and_writes_nothing(tmp_path):
 
 def test_the_estimator_trains_on_driven_frames_from_an_init(plain, tmp_path):
     from lvs.corrnet import CorrConfig
-    from train.corrtrain import CorrTrainConfig, run, union
+    from train.corrtrain import CorrTrainConfig, run
     from train.data import TrainData
     from lvs.errors import UserError
 
@@ -65,12 +65,33 @@ def test_the_estimator_trains_on_driven_frames_from_an_init(plain, tmp_path):
     first = run(CorrTrainConfig(dataset=plain, out=tmp_path / "c0", steps=2, batch_size=2,
                                 model=CorrConfig(dim=32, layers=1, dustbin=False)))
     a, b = TrainData.load(plain), TrainData.load(driven)
-    u = union(a, b)
+    u = TrainData.concat(a, b)
     assert len(u) == len(a) + len(b)
-    i = len(a) + 1  # a frame of the second part keeps its own goal image
+    i = len(a) + 1  # a frame of the second part keeps its own goal image and its own episode
     np.testing.assert_array_equal(u.goal_rgb[u.goal_of[i]], b.goal_rgb[b.goal_of[1]])
+    assert not set(u.episode[:len(a)]) & set(u.episode[len(a):])
+    assert not u.has_next[len(a) - 1]  # no frame "follows" across the seam
+    np.testing.assert_array_equal(u.held_of[len(a):] >= len(a), b.held_of >= 0)
     cfg = CorrTrainConfig(dataset=plain, extra=[driven], init=first, out=tmp_path / "c1", steps=1, batch_size=2)
     assert cfg.model.dim == 32 and cfg.model.dustbin is False  # the model of the init run
     run(cfg)
     with pytest.raises(UserError, match="train-split"):
         CorrTrainConfig(dataset=plain, extra=[datagen(tmp_path / "val", split="val", episodes=1)], out=tmp_path / "c2")
+
+
+def test_the_policy_pretrains_on_a_union_and_refuses_a_val_extra(plain, tmp_path):
+    """`lvs pretrain --model lvs --extra-dataset`: DAgger's aggregate of the rounds; the extra
+    dataset is part of the run's identity, and only a train split may join."""
+    import json
+
+    driven = datagen(tmp_path / "ibvs-driven", episodes=2, extra=("--driver", "ibvs-gt4-constdepth"))
+    out = tmp_path / "p"
+    r = lvs_cmd("pretrain", "--dataset", plain, "--extra-dataset", driven, "--out", out, "--steps", 2, "--batch-size", 4)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "config.json").read_text())["identity"]["extra"] == [str(driven.resolve())]
+    r = lvs_cmd("pretrain", "--dataset", plain, "--out", out, "--steps", 2, "--batch-size", 4)  # same folder, no extra
+    assert r.returncode == 2 and (out / "model.safetensors").exists()
+    val = datagen(tmp_path / "val", split="val", episodes=1)
+    assert "train-split" in _one_line_exit2(lvs_cmd("pretrain", "--dataset", plain, "--extra-dataset", val,
+                                                    "--out", tmp_path / "q", "--steps", 1))
+    assert not (tmp_path / "q").exists()

@@ -74,6 +74,8 @@ class PretrainConfig:
     """Left-right mirror augmentation (image flipped, action a -> 6 - a)."""
     val_frames: int = 4096
     """Validation frames (a fixed random subset of --val)."""
+    extra: list[Path] = field(default_factory=list)
+    """More train-split datasets whose frames join --dataset's, e.g. rounds of `lvs datagen --driver` (DAgger: the states the servo visits, labelled by the oracle)."""
 
     def __post_init__(self):
         from lvs.dataset import dataset_meta
@@ -87,6 +89,12 @@ class PretrainConfig:
             raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
         check_device(self.device)
         res = int(dataset_meta(self.dataset)["resolution"])
+        self.extra = [Path(p) for p in self.extra]
+        for p in self.extra:
+            m = dataset_meta(p)
+            if m["split"] != "train" or int(m["resolution"]) != res:
+                raise UserError(f"--extra-dataset {p} is a {m['split']}-split dataset at {m['resolution']}x{m['resolution']}; "
+                                f"give train-split datasets at {res}x{res}")
         if self.val is not None:
             vmeta = dataset_meta(self.val)
             if (vres := int(vmeta["resolution"])) != res:
@@ -99,7 +107,11 @@ class PretrainConfig:
             self.model.corr = str(Path(self.model.corr).resolve())  # from any cwd
 
     def identity(self) -> dict:
-        return _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
+        d = _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
+        d["extra"] = [str(p.resolve()) for p in self.extra]
+        if not d["extra"]:  # runs from before --extra-dataset keep their identity
+            d.pop("extra")
+        return d
 
 
 @dataclass

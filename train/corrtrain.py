@@ -215,26 +215,6 @@ def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -
     return finish_errors(acc)
 
 
-@dataclass
-class Frames:
-    """What the estimator reads of a dataset (RGB, goal images, GT maps), for a union of several."""
-    resolution: int
-    rgb: np.ndarray
-    corr: np.ndarray
-    goal_rgb: np.ndarray
-    goal_of: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.rgb)
-
-
-def union(*parts) -> Frames:
-    """One frame table of several datasets (``TrainData`` or ``Frames``)."""
-    offsets = np.cumsum([0] + [len(p.goal_rgb) for p in parts[:-1]])
-    return Frames(parts[0].resolution, np.concatenate([p.rgb for p in parts]), np.concatenate([p.corr for p in parts]),
-                  np.concatenate([p.goal_rgb for p in parts]), np.concatenate([p.goal_of + o for p, o in zip(parts, offsets)]))
-
-
 # --------------------------------------------------------------------------- the loop
 
 
@@ -270,7 +250,7 @@ def run(cfg: CorrTrainConfig) -> Path:
 
     data = TrainData.load(cfg.dataset)
     if cfg.extra:
-        data = union(data, *[TrainData.load(p) for p in cfg.extra])
+        data = TrainData.concat(data, *[TrainData.load(p) for p in cfg.extra])
     val = TrainData.load(cfg.val) if cfg.val else None
     vframes = None
     if val is not None:

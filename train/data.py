@@ -177,6 +177,20 @@ class TrainData:
     def __len__(self) -> int:
         return len(self.action)
 
+    @classmethod
+    def concat(cls, *parts: "TrainData") -> "TrainData":
+        """One table of several datasets of one resolution (``--extra-dataset``): each frame keeps its
+        own goal image, and episode numbers are shifted so that no two parts share one."""
+        if len({p.resolution for p in parts}) != 1:
+            raise ValueError("datasets of different resolutions")
+        goal_off = np.cumsum([0] + [len(p.goal_rgb) for p in parts[:-1]])
+        ep_off = np.cumsum([0] + [int(p.episode.max()) + 1 if len(p) else 0 for p in parts[:-1]])
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        return cls(parts[0].resolution, cat("rgb"), cat("corr"), cat("action"),
+                   np.concatenate([p.episode + o for p, o in zip(parts, ep_off)]), cat("frame"), cat("goal_rgb"),
+                   np.concatenate([p.goal_of + o for p, o in zip(parts, goal_off)]), cat("has_next"), cat("state"),
+                   cat("goal_pose"))
+
     @functools.cached_property
     def held_of(self) -> np.ndarray:
         """(N,) ``--memory``'s held map of each frame: the row of the last earlier frame of its

@@ -84,6 +84,8 @@ def run(cfg: PretrainConfig) -> Path:
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": mcfg.to_dict()})
 
     data = TrainData.load(cfg.dataset, smooth=mcfg.smooth, corr=mcfg.corr)  # --corr: the estimator's maps
+    if cfg.extra:
+        data = TrainData.concat(data, *[TrainData.load(p, smooth=mcfg.smooth, corr=mcfg.corr) for p in cfg.extra])
     val = TrainData.load(cfg.val, smooth=mcfg.smooth, corr=mcfg.corr) if cfg.val else None
     pool = data.indices(mcfg.name)
     vframes = None
