@@ -33,6 +33,7 @@ from typing import Annotated, Optional
 import typer
 
 from lvs.cli.reproduce_objects import method_args, object_steps
+from lvs.cli.reproduce_dagger import dagger_steps
 from lvs.proc import CORE_SHARE_ENV, cores_per_job, held_locks
 
 
@@ -118,6 +119,9 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                    "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
     # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
+    if s.objects and s.corr_steps:  # DAgger for the images-only policy, first driven by the wider mixed-goal seed 0 on the estimate
+        rgb += dagger_steps(steps, s, d, r, ds, ev, workers, pretrain, corr,
+                            f"{ft('lvs-mixed50-ch', 0) / 'best'}@corr:{corr}")
     best = [ft("lvs", k) / "best" for k in s.seeds]
     table1 = [pre(b, k) for b in ("lvs", *s.baselines) if b != "inverse-dynamics" for k in s.seeds]
     steps.append(("eval-table1", ["eval", "--dataset", ds["test"], "--out", ev / "table1", "--suite", "table1", *method_args(table1)]))
@@ -136,7 +140,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
                               *(("rgb",) if s.corr_steps else ()))]
     if s.objects:
-        evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch",) if s.corr_steps else ())]
+        evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch", ev / "rgb-dagger") if s.corr_steps else ())]
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
         steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-ch", ev / "objects-detector",
