@@ -21,6 +21,20 @@ def not_test(option: str, root: Path, split: str) -> None:
                         f"choose on a validation split: `lvs datagen --split val --out DIR`, then {option} DIR")
 
 
+def extra_datasets(extra, resolution: int) -> list[tuple[Path, dict]]:
+    """--extra-dataset: train-split datasets of ``resolution``; each as (path, its meta)."""
+    from lvs.dataset import dataset_meta
+
+    out = []
+    for p in map(Path, extra):
+        m = dataset_meta(p)
+        if m["split"] != "train" or int(m["resolution"]) != resolution:
+            raise UserError(f"--extra-dataset {p} is a {m['split']}-split dataset at {m['resolution']}x{m['resolution']}; "
+                            f"give train-split datasets at {resolution}x{resolution}")
+        out.append((p, m))
+    return out
+
+
 def check_corr(run, model: str, resolution: int) -> None:
     """--corr names an estimator of this resolution, for the correspondence-map policy."""
     from lvs.corrnet import read_config

@@ -14,7 +14,7 @@ from functools import cache
 from pathlib import Path
 
 from lvs.errors import UserError
-from train.checks import check_corr, check_device, not_test, positive
+from train.checks import check_corr, check_device, extra_datasets, not_test, positive
 from train.modelconfig import MODEL_NAMES, NUM_ACTIONS, ONLINE_MODELS, ModelConfig  # noqa: F401  (re-exported)
 
 PRETRAIN_KIND = "lvs-pretrain"
@@ -89,12 +89,7 @@ class PretrainConfig:
             raise UserError(f"unknown --lr-schedule {self.lr_schedule!r}; use cosine or constant")
         check_device(self.device)
         res = int(dataset_meta(self.dataset)["resolution"])
-        self.extra = [Path(p) for p in self.extra]
-        for p in self.extra:
-            m = dataset_meta(p)
-            if m["split"] != "train" or int(m["resolution"]) != res:
-                raise UserError(f"--extra-dataset {p} is a {m['split']}-split dataset at {m['resolution']}x{m['resolution']}; "
-                                f"give train-split datasets at {res}x{res}")
+        self.extra = [p for p, _ in extra_datasets(self.extra, res)]
         if self.val is not None:
             vmeta = dataset_meta(self.val)
             if (vres := int(vmeta["resolution"])) != res:

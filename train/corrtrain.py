@@ -70,7 +70,7 @@ class CorrTrainConfig:
 
     def __post_init__(self):
         from lvs.dataset import check_view_goals, dataset_meta
-        from train.checks import check_device, not_test, positive
+        from train.checks import check_device, extra_datasets, not_test, positive
 
         self.dataset, self.out = Path(self.dataset), Path(self.out)
         self.val = Path(self.val) if self.val else None
@@ -84,13 +84,10 @@ class CorrTrainConfig:
             raise UserError(f"--dataset {self.dataset} is a {meta['split']}-split dataset; train the estimator on a train split "
                             "(`lvs datagen --split train`) so that val and test scenes stay unseen")
         check_view_goals(self.dataset, meta, "--dataset", "the correspondence estimator")
-        self.extra = [Path(p) for p in self.extra]
-        for p in self.extra:
-            m = dataset_meta(p)
-            if m["split"] != "train" or int(m["resolution"]) != res:
-                raise UserError(f"--extra-dataset {p} is a {m['split']}-split dataset at {m['resolution']}x{m['resolution']}; "
-                                f"give train-split datasets at {res}x{res}")
+        self.extra = []
+        for p, m in extra_datasets(self.extra, res):
             check_view_goals(p, m, "--extra-dataset", "the correspondence estimator")
+            self.extra.append(p)
         if self.init is not None:
             from lvs.corrnet import read_config
 
