@@ -84,10 +84,10 @@ class CorrTrainConfig:
             raise UserError(f"--dataset {self.dataset} is a {meta['split']}-split dataset; train the estimator on a train split "
                             "(`lvs datagen --split train`) so that val and test scenes stay unseen")
         check_view_goals(self.dataset, meta, "--dataset", "the correspondence estimator")
-        self.extra = []
-        for p, m in extra_datasets(self.extra, res):
+        checked = extra_datasets(self.extra, res)
+        for p, m in checked:
             check_view_goals(p, m, "--extra-dataset", "the correspondence estimator")
-            self.extra.append(p)
+        self.extra = [p for p, _ in checked]
         if self.init is not None:
             from lvs.corrnet import read_config
 
