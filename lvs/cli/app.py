@@ -151,7 +151,7 @@ def pretrain(
     corr_layers: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "layers"))] = CM.layers,
     dustbin: Annotated[bool, typer.Option(help="--model corr: " + doc(CM, "dustbin"))] = CM.dustbin,
     match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
-    extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(C, "extra"))] = None,
+    extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(P, "extra"))] = None,
     init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init"))] = None,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""

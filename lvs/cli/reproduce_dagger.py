@@ -28,7 +28,7 @@ def dagger_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
     ds["val-drv1"] = d / f"val-drv1-{res}"  # what each pretrain's val accuracy reads: the first driver's val rollouts
     steps.append(("datagen-val-drv1", ["datagen", "--out", ds["val-drv1"], "--split", "val", "--episodes", s.val, "--seed", 21,
                                        "--workers", workers, "--resolution", res, "--driver", first_driver]))
-    driver, last = first_driver, len(ROUNDS)
+    driver, last, pres = first_driver, len(ROUNDS), []
     for k, (share, seed, parts) in enumerate(ROUNDS, 1):
         ds[f"train-drv{k}"] = d / f"train-drv{k}-{res}"
         steps.append((f"datagen-train-drv{k}", ["datagen", "--out", ds[f"train-drv{k}"], "--split", "train",
@@ -38,8 +38,8 @@ def dagger_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
         tag = f"lvs-rgb-drv{k}"
         for seed_k in (s.seeds if k == last else (0,)):
             pretrain(tag, seed_k, "lvs", ds[f"train-drv{parts[0]}"], ds["val-drv1"], s.pretrain_steps, *opts, *union)
+            pres.append(pre(tag, seed_k))
         driver = str(pre(tag, 0))
-    pres = [pre(f"lvs-rgb-drv{k}", 0) for k in range(1, last)] + [pre(f"lvs-rgb-drv{last}", k) for k in s.seeds]
     steps.append(("eval-rgb-dagger-val", ["eval", "--dataset", ds["val"], "--out", ev / "rgb-dagger-val", *method_args(pres)]))
     final = pres[last - 1:]  # the last round's seeds, chosen on val against the GT-trained policies on the estimate (eval-rgb-ch-val)
     steps.append(("eval-rgb-dagger", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-dagger", "--video", 2, *method_args(final)]))
