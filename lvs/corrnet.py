@@ -214,17 +214,26 @@ def build(cfg: CorrConfig):
     return _modules()(cfg)
 
 
+def map_tensor(out: dict, resolution: int, threshold: float = 0.5):
+    """The network's output -> (B, 3, H, W) maps of CONTRACTS §2 as a differentiable tensor: the
+    values are those of :func:`to_map`, and the thresholded validity passes its gradient straight
+    through to the co-visibility probability (``lvs pretrain --tune-corr`` trains through it)."""
+    import torch
+    import torch.nn.functional as Fn
+
+    flow = Fn.interpolate(out["flow"], size=(resolution, resolution), mode="bilinear", align_corners=False)
+    p = torch.sigmoid(Fn.interpolate(out["valid_logit"], size=(resolution, resolution), mode="bilinear", align_corners=False))
+    valid = (p > threshold).to(p.dtype) + (p - p.detach())  # exactly 0 or 1 forward
+    return torch.cat([flow * valid, valid], 1)
+
+
 def to_map(out: dict, resolution: int, threshold: float = 0.5) -> np.ndarray:
     """The network's output -> (B, H, W, 3) float32 maps of CONTRACTS §2 (bilinear upsampling);
     pixels whose co-visibility probability is below ``threshold`` are invalid."""
     import torch
-    import torch.nn.functional as Fn
 
     with torch.no_grad():
-        flow = Fn.interpolate(out["flow"].float(), size=(resolution, resolution), mode="bilinear", align_corners=False)
-        logit = math.log(threshold / (1.0 - threshold))
-        valid = Fn.interpolate(out["valid_logit"].float(), size=(resolution, resolution), mode="bilinear", align_corners=False) > logit
-        m = torch.cat([flow * valid, valid.float()], 1).permute(0, 2, 3, 1)
+        m = map_tensor({k: out[k].float() for k in ("flow", "valid_logit")}, resolution, threshold).permute(0, 2, 3, 1)
     return np.ascontiguousarray(m.cpu().numpy())
 
 

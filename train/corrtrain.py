@@ -123,27 +123,30 @@ def lr_at(cfg: CorrTrainConfig, step: int) -> float:
 # --------------------------------------------------------------------------- batches
 
 
-def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str):
+def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str, flips: bool = False):
     """Current images, goal images (B, 3, R, R) float and GT maps (B, 3, R, R) for frames ``idx``;
-    augmented when ``rng`` is given."""
+    augmented when ``rng`` is given. ``flips``: also return which pairs were mirrored (bool array)."""
     import torch
 
+    flip = np.zeros(len(idx), bool)
     cur = torch.from_numpy(data.rgb[idx]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
     goal = torch.from_numpy(data.goal_rgb[data.goal_of[idx]]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
     gt = torch.from_numpy(data.corr[idx].astype(np.float32)).permute(0, 3, 1, 2)
     if rng is not None:
         n = len(idx)
-        flip = torch.from_numpy(rng.random(n) < 0.5)[:, None, None, None]
+        flip = rng.random(n) < 0.5
+        f = torch.from_numpy(flip)[:, None, None, None]
         gt_m = gt.flip(3)
         gt_m[:, 0] = -gt_m[:, 0]
-        cur, goal, gt = (torch.where(flip, cur.flip(3), cur), torch.where(flip, goal.flip(3), goal), torch.where(flip, gt_m, gt))
+        cur, goal, gt = (torch.where(f, cur.flip(3), cur), torch.where(f, goal.flip(3), goal), torch.where(f, gt_m, gt))
         perm = torch.from_numpy(np.stack([rng.permutation(3) for _ in range(n)]))[:, :, None, None].expand(-1, -1, *cur.shape[2:])
         cur, goal = cur.gather(1, perm), goal.gather(1, perm)
         for img in (cur, goal):
             c = torch.from_numpy(rng.uniform(0.7, 1.3, n).astype(np.float32))[:, None, None, None]
             b = torch.from_numpy(rng.uniform(-0.1, 0.1, n).astype(np.float32))[:, None, None, None]
             img.mul_(c).add_(b).clamp_(-0.5, 0.5)
-    return cur.to(device), goal.to(device), gt.to(device)
+    out = cur.to(device), goal.to(device), gt.to(device)
+    return (*out, flip) if flips else out
 
 
 def match_targets(gt, cells: int):

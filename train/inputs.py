@@ -33,9 +33,15 @@ def correspondence_input(corr: np.ndarray, resolution: int, use_valid_mask: bool
     """(B, R, R, 3) maps -> (B, C, R, R) float: offsets divided by the image size, optional mask."""
     import torch
 
-    t = torch.from_numpy(np.ascontiguousarray(corr)).float().permute(0, 3, 1, 2)
-    scale = torch.tensor([1.0 / resolution, 1.0 / resolution, 1.0]).view(1, 3, 1, 1)
-    t = t * scale
+    return scale_map(torch.from_numpy(np.ascontiguousarray(corr)).float().permute(0, 3, 1, 2), resolution, use_valid_mask)
+
+
+def scale_map(t, resolution: int, use_valid_mask: bool):
+    """(B, 3, R, R) map tensor in pixels -> the policy's input: offsets divided by the image size,
+    the valid mask kept or dropped (differentiable: ``--tune-corr`` trains through it)."""
+    import torch
+
+    t = t * torch.tensor([1.0 / resolution, 1.0 / resolution, 1.0], dtype=t.dtype, device=t.device).view(1, 3, 1, 1)
     return t if use_valid_mask else t[:, :2].contiguous()
 
 
