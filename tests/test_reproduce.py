@@ -36,6 +36,7 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     assert any(line.startswith("| finetune-lvs-mixed/best |") and "| 2 |" in line for line in objects.splitlines())
     assert "objects-view" in md
     assert "rgb-dagger" in md and (out / "datasets" / "train-drv4-64").exists()  # the images-only DAgger rounds
+    assert "rgb-tune" in md and (out / "runs" / "tune-lvs-rgb-drv4-s1" / "corr" / "model.safetensors").exists()  # tuned together
     again = _lvs("reproduce", "--scale", "smoke", "--out", out)
     assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone
 

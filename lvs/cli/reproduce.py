@@ -140,7 +140,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
                               *(("rgb",) if s.corr_steps else ()))]
     if s.objects:
-        evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch", ev / "rgb-dagger") if s.corr_steps else ())]
+        evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch", ev / "rgb-dagger", ev / "rgb-tune") if s.corr_steps else ())]
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
     if s.objects:  # the object-goal test set is another test set: a page of its own
         steps.append(("report-objects", ["report", "page", ev / "objects", ev / "objects-ch", ev / "objects-detector",

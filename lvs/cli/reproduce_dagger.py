@@ -1,7 +1,9 @@
 """The images-only DAgger steps of ``lvs reproduce`` (README "DAgger for the policy"): rounds of
 train episodes driven by the images-only servo of the round before, labelled by the oracle at every
-state it visits; the policy pretrained on the estimator's maps of their union, chosen on val and
-scored once on test. (A DQN finetune with the estimator in the env workers was tried and not chosen.)"""
+state it visits; the policy pretrained on the estimator's maps of their union; then each seed's
+policy and the estimator tuned together on that union (``lvs pretrain --tune-corr``), chosen on val
+over the untuned rounds and scored on test. (A DQN finetune with the estimator in the env workers
+was tried and not chosen.)"""
 
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ if TYPE_CHECKING:
 
 # (train episodes as a share of the scale's, datagen seed, what the round's policy trains on: the rounds, newest first)
 ROUNDS = ((1 / 2, 21, (1,)), (3 / 8, 22, (2,)), (3 / 8, 23, (3, 2, 1)), (3 / 8, 24, (4, 3, 2, 1)))
+#: steps of the joint tuning, as a share of the pretrain's (600 of 1,500)
+TUNE_SHARE = 0.4
 
 
 def dagger_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, workers: int, pretrain, corr: Path,
@@ -43,4 +47,12 @@ def dagger_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
     steps.append(("eval-rgb-dagger-val", ["eval", "--dataset", ds["val"], "--out", ev / "rgb-dagger-val", *method_args(pres)]))
     final = pres[last - 1:]  # the last round's seeds, chosen on val against the GT-trained policies on the estimate (eval-rgb-ch-val)
     steps.append(("eval-rgb-dagger", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-dagger", "--video", 2, *method_args(final)]))
-    return pres
+    n = max(int(s.pretrain_steps * TUNE_SHARE), 2)
+    tunes = [r / f"tune-{tag}-s{k}" for k in s.seeds]  # tag: the last round's
+    for k, run in zip(s.seeds, tunes):
+        steps.append((f"tune-{tag}-s{k}", ["pretrain", "--tune-corr", "--init", pre(tag, k), "--dataset", ds[f"train-drv{parts[0]}"],
+                                           *union, "--val", ds["val-drv1"], "--out", run, "--seed", k, "--steps", n,
+                                           "--eval-every", max(n // 4, 1), "--checkpoint-every", max(n // 4, 1)]))
+    steps.append(("eval-rgb-tune-val", ["eval", "--dataset", ds["val"], "--out", ev / "rgb-tune-val", *method_args(tunes)]))
+    steps.append(("eval-rgb-tune", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-tune", "--video", 2, *method_args(tunes)]))
+    return pres + tunes
