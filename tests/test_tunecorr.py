@@ -74,7 +74,8 @@ def test_tune_corr_bad_input_is_one_line_and_writes_nothing(rgb_policy, tiny_dat
     cases = [(("--dataset", train), "needs --init"),
              (("--init", gt, "--dataset", train), "--corr CORR_RUN"),  # a policy on the GT map has no estimator to tune
              (("--init", pol, "--dataset", train, "--val", test), "test-split"),
-             (("--init", pol, "--dataset", tiny_val), "train split")]
+             (("--init", pol, "--dataset", tiny_val), "train split"),
+             (("--init", pol, "--dataset", train, "--corr", pol), "drop --corr")]  # the estimator comes from --init
     for extra, msg in cases:
         assert msg in _one_line_exit2(lvs_cmd("pretrain", "--tune-corr", *extra, "--out", tmp_path / "x", "--steps", 1))
         assert not (tmp_path / "x").exists()

@@ -37,7 +37,8 @@ def doc(cls, name: str) -> str:
     return _field_docs(cls)[name]
 
 
-def _identity(cfg, drop: tuple[str, ...]) -> dict:
+def run_identity(cfg, drop: tuple[str, ...]) -> dict:
+    """A config's identity: its fields as JSON values (paths resolved), less ``drop``."""
     d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}  # paths from any cwd
     for k in drop:  # what a resumed run may change (its length, its folder, how it runs, how often it reports)
         d.pop(k)
@@ -102,7 +103,7 @@ class PretrainConfig:
             self.model.corr = str(Path(self.model.corr).resolve())  # from any cwd
 
     def identity(self) -> dict:
-        d = _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
+        d = run_identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
         d["extra"] = [str(p.resolve()) for p in self.extra]
         if not d["extra"]:  # runs from before --extra-dataset keep their identity
             d.pop("extra")
@@ -299,5 +300,5 @@ class FinetuneConfig:
         return mcfg
 
     def identity(self) -> dict:
-        return _identity(self, ("steps", "out", "device", "workers", "threads", "eval_every", "checkpoint_every",
+        return run_identity(self, ("steps", "out", "device", "workers", "threads", "eval_every", "checkpoint_every",
                                 "eval_episodes", "compile"))

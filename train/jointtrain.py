@@ -31,7 +31,7 @@ import numpy as np
 
 from lvs.errors import Diverged, UserError
 from lvs.proc import share_cores
-from train.configs import PRETRAIN_KIND, ModelConfig, _identity
+from train.configs import PRETRAIN_KIND, ModelConfig, run_identity
 
 
 @dataclass
@@ -102,7 +102,7 @@ class JointConfig:
             not_test("--val", self.val, vmeta["split"])
 
     def identity(self) -> dict:
-        d = _identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
+        d = run_identity(self, ("steps", "out", "device", "eval_every", "checkpoint_every", "val_frames"))
         d["tune_corr"], d["extra"] = True, [str(p.resolve()) for p in self.extra]
         return d
 
@@ -163,6 +163,7 @@ def run(cfg: JointConfig) -> Path:
     from tqdm import tqdm
 
     from lvs.corrnet import Estimator
+    from lvs.dataset import dataset_meta
     from train.corrtrain import batch as make_batch, loss_terms
     from train.data import TrainData
     from train.models import load_model
@@ -171,7 +172,7 @@ def run(cfg: JointConfig) -> Path:
     resuming = prepare_run_dir(cfg.out, PRETRAIN_KIND, cfg.identity(), "pretrain --tune-corr")
     run_dir = cfg.out
     full_cfg = {"kind": PRETRAIN_KIND, "identity": cfg.identity(), "steps": cfg.steps, "dataset_split": "train",
-                "val_split": "val" if cfg.val else None, "init": str(cfg.init.resolve()), "argv": sys.argv}
+                "val_split": dataset_meta(cfg.val)["split"] if cfg.val else None, "init": str(cfg.init.resolve()), "argv": sys.argv}
     policy = load_model(cfg.init, cfg.device, what="--init").train()
     est = Estimator(Path(cfg.model.corr), cfg.model.resolution, cfg.device, what="the --init run's estimator").net.train()
     policy.cfg.corr = str((run_dir / "corr").resolve())  # the policy now reads the estimator tuned with it

@@ -163,6 +163,11 @@ def pretrain(
     if tune_corr:
         if init is None:
             raise UserError("--tune-corr needs --init: an `lvs pretrain --model lvs --corr CORR_RUN` run to tune with its estimator")
+        given = [f"--{n}" for n, v, d in (("model", model, M.name), ("corr", corr, None), ("coords", coords, M.coords),
+                                           ("head-hidden", head_hidden, M.head_hidden), ("smooth", smooth, M.smooth),
+                                           ("memory", memory, M.memory), ("lr-schedule", lr_schedule, P.lr_schedule)) if v != d]
+        if given:
+            raise UserError(f"--tune-corr takes the network and its estimator from --init, and its schedule is cosine; drop {', '.join(given)}")
         from train.jointtrain import run as run_joint
 
         typer.echo(str(run_joint(J(init=init, dataset=dataset, out=out or J.out, steps=pick(steps, J.steps),
