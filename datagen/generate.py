@@ -101,13 +101,18 @@ class DatagenConfig:
 
     def make_driver(self):
         """The ``--driver`` controller, built by ``driver_factory`` (the CLI passes lvs eval's
-        method parser, so that datagen does not import the layers above it)."""
+        method parser, so that datagen does not import the layers above it). Built once per process:
+        the check in ``__post_init__`` and every shard a worker writes share it."""
         import importlib
 
         if not self.driver_factory:
             raise UserError("--driver needs a driver_factory ('module:function'); the lvs CLI sets it")
-        mod, fn = self.driver_factory.split(":")
-        return getattr(importlib.import_module(mod), fn)(self.driver, self.resolution)
+        key = (self.driver, self.resolution, self.driver_factory)
+        if key not in _DRIVERS:
+            mod, fn = self.driver_factory.split(":")
+            _DRIVERS.clear()
+            _DRIVERS[key] = getattr(importlib.import_module(mod), fn)(self.driver, self.resolution)
+        return _DRIVERS[key]
 
     def identity(self) -> dict:
         """What defines the data: two runs with the same identity write the same episodes."""
@@ -292,16 +297,12 @@ def _worker_env(cfg: DatagenConfig):
     return _ENV
 
 
-_DRIVER = None
+#: the driver controller of this process, keyed by (method, resolution, factory): see ``make_driver``
+_DRIVERS: dict = {}
 
 
 def _worker_driver(cfg: DatagenConfig):
-    global _DRIVER
-    if cfg.driver is None:
-        return None
-    if _DRIVER is None or _DRIVER[0] != (cfg.driver, cfg.resolution):
-        _DRIVER = ((cfg.driver, cfg.resolution), cfg.make_driver())
-    return _DRIVER[1]
+    return None if cfg.driver is None else cfg.make_driver()
 
 
 # --------------------------------------------------------------------------- run

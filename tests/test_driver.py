@@ -65,7 +65,7 @@ def test_the_estimator_trains_on_driven_frames_from_an_init(plain, tmp_path):
     first = run(CorrTrainConfig(dataset=plain, out=tmp_path / "c0", steps=2, batch_size=2,
                                 model=CorrConfig(dim=32, layers=1, dustbin=False)))
     a, b = TrainData.load(plain), TrainData.load(driven)
-    u = TrainData.concat(a, b)
+    u = TrainData.load_union([plain, driven])
     assert len(u) == len(a) + len(b)
     i = len(a) + 1  # a frame of the second part keeps its own goal image and its own episode
     np.testing.assert_array_equal(u.goal_rgb[u.goal_of[i]], b.goal_rgb[b.goal_of[1]])

@@ -248,9 +248,7 @@ def run(cfg: CorrTrainConfig) -> Path:
     step, best = int(state["step"]), state.get("best")
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict()})
 
-    data = TrainData.load(cfg.dataset)
-    if cfg.extra:
-        data = TrainData.concat(data, *[TrainData.load(p) for p in cfg.extra])
+    data = TrainData.load_union([cfg.dataset, *cfg.extra])
     val = TrainData.load(cfg.val) if cfg.val else None
     vframes = None
     if val is not None:

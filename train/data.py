@@ -9,6 +9,7 @@ dataset changes.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import hashlib
@@ -178,18 +179,38 @@ class TrainData:
         return len(self.action)
 
     @classmethod
-    def concat(cls, *parts: "TrainData") -> "TrainData":
-        """One table of several datasets of one resolution (``--extra-dataset``): each frame keeps its
-        own goal image, and episode numbers are shifted so that no two parts share one."""
-        if len({p.resolution for p in parts}) != 1:
+    def load_union(cls, roots, smooth: int = 0, corr: Path | str | None = None) -> "TrainData":
+        """``load`` of several datasets of one resolution as one table (``--extra-dataset``, DAgger's
+        union of rounds): each frame keeps its own goal image, and episode numbers are shifted so that
+        no two parts share one. The table is allocated once and each part copied in and dropped, so
+        the peak is the union plus its largest part, not twice the union."""
+        import h5py
+
+        roots = list(roots)
+        if len(roots) == 1:
+            return cls.load(roots[0], smooth, corr)
+        sizes = []
+        for r in roots:
+            with h5py.File(build_cache(r), "r") as h:
+                sizes.append((len(h["action"]), len(h["goal_rgb"]), int(h.attrs["resolution"])))
+        if len({s[2] for s in sizes}) != 1:
             raise ValueError("datasets of different resolutions")
-        goal_off = np.cumsum([0] + [len(p.goal_rgb) for p in parts[:-1]])
-        ep_off = np.cumsum([0] + [int(p.episode.max()) + 1 if len(p) else 0 for p in parts[:-1]])
-        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-        return cls(parts[0].resolution, cat("rgb"), cat("corr"), cat("action"),
-                   np.concatenate([p.episode + o for p, o in zip(parts, ep_off)]), cat("frame"), cat("goal_rgb"),
-                   np.concatenate([p.goal_of + o for p, o in zip(parts, goal_off)]), cat("has_next"), cat("state"),
-                   cat("goal_pose"))
+        n, g = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
+        out: dict = {}
+        fi = gi = ep_off = 0
+        for r, (nf, ng, _) in zip(roots, sizes):
+            p = cls.load(r, smooth, corr)
+            for name in FIELDS:
+                a = getattr(p, name)
+                if name not in out:
+                    out[name] = np.empty((g if name == "goal_rgb" else n,) + a.shape[1:], a.dtype)
+                lo = gi if name == "goal_rgb" else fi
+                shift = {"episode": ep_off, "goal_of": gi}.get(name)
+                out[name][lo:lo + len(a)] = a if shift is None else a + shift
+            ep_off += int(p.episode.max()) + 1 if len(p) else 0
+            fi, gi = fi + nf, gi + ng
+            del p
+        return cls(sizes[0][2], **out)
 
     @functools.cached_property
     def held_of(self) -> np.ndarray:
@@ -213,6 +234,10 @@ class TrainData:
         if model_name == "inverse-dynamics":
             return np.nonzero(self.has_next)[0]
         return np.arange(len(self))
+
+
+#: the per-frame and per-goal arrays of a :class:`TrainData`, in its field order
+FIELDS = tuple(f.name for f in dataclasses.fields(TrainData))[1:]
 
 
 def model_inputs(data: TrainData, idx: np.ndarray, cfg) -> list:

@@ -183,9 +183,7 @@ def run(cfg: JointConfig) -> Path:
     step = int(checkpoints.load(ck, opt, {"model": policy, "corr": est})["step"]) if ck is not None else 0
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": policy.cfg.to_dict()})
 
-    data = TrainData.load(cfg.dataset)
-    if cfg.extra:
-        data = TrainData.concat(data, *[TrainData.load(p) for p in cfg.extra])
+    data = TrainData.load_union([cfg.dataset, *cfg.extra])
     val = TrainData.load(cfg.val) if cfg.val else None
     vframes = None if val is None else np.sort(np.random.default_rng(1234).choice(
         len(val), size=min(cfg.val_frames, len(val)), replace=False))

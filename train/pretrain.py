@@ -83,9 +83,7 @@ def run(cfg: PretrainConfig) -> Path:
         step = int(checkpoints.load(ck, opt, {"model": model})["step"])
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": mcfg.to_dict()})
 
-    data = TrainData.load(cfg.dataset, smooth=mcfg.smooth, corr=mcfg.corr)  # --corr: the estimator's maps
-    if cfg.extra:
-        data = TrainData.concat(data, *[TrainData.load(p, smooth=mcfg.smooth, corr=mcfg.corr) for p in cfg.extra])
+    data = TrainData.load_union([cfg.dataset, *cfg.extra], smooth=mcfg.smooth, corr=mcfg.corr)  # --corr: the estimator's maps
     val = TrainData.load(cfg.val, smooth=mcfg.smooth, corr=mcfg.corr) if cfg.val else None
     pool = data.indices(mcfg.name)
     vframes = None
