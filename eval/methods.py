@@ -1,4 +1,4 @@
-"""What ``lvs eval --method`` names: the oracle, an IBVS variant with its options, or a policy run
+"""What ``lvs eval --method`` names: the oracle, an IBVS or PBVS variant with its options, or a policy run
 with its correspondence source, each with an optional imperfect detector for object goals."""
 
 from __future__ import annotations
@@ -64,6 +64,36 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
+PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map)"
+
+
+def make_pbvs(method: str, seed: int = 0):
+    """``pbvs[-FEATURES][@option...]``: depth-free PBVS (``eval.pbvs``) on ``gtdense`` (the default),
+    keypoints, or the learned estimator's map ``corr:CORR_RUN``, e.g. ``pbvs-corr:models/corr-128@thr2``."""
+    from eval.pbvs import FEATURES as PBVS_FEATURES, PBVS
+
+    base, *opts = method.split("@")
+    feat = "gtdense" if base == "pbvs" else base[5:] if base.startswith("pbvs-") else ""
+    corr_run = feat[5:] if feat.startswith("corr:") else None
+    if corr_run is None and feat not in PBVS_FEATURES or corr_run == "":
+        raise UserError(f"unknown method {method!r}; PBVS variants are pbvs, {', '.join('pbvs-' + f for f in PBVS_FEATURES)} "
+                        "and pbvs-corr:CORR_RUN")
+    kw: dict = {}
+    names = {"thr": ("threshold_px", float), "kbeta": ("k_beta", float), "turn": ("max_turn", lambda x: math.radians(float(x))),
+             "stride": ("dense_stride", int)}
+    for o in opts:
+        m = re.fullmatch(r"(thr|kbeta|turn|stride)(-?\d+\.?\d*|-?\.\d+)", o)
+        if m is None:
+            raise UserError(f"unknown PBVS option @{o} in {method!r}; use {PBVS_OPTIONS}")
+        key, conv = names[m.group(1)]
+        kw[key] = conv(m.group(2))
+    if not (kw.get("threshold_px", 1) > 0 and 0 < kw.get("max_turn", 0.1) <= math.pi / 4 and kw.get("dense_stride", 1) >= 1):
+        raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1")
+    ctrl = PBVS("corr" if corr_run else feat, seed=seed, corr_run=corr_run, **kw)
+    ctrl.name = method
+    return ctrl
+
+
 def detector_of(method: str) -> tuple[str, tuple[float, float]]:
     """``METHOD@boxS@partP`` -> (METHOD, (S, P)): on object goals, the crop comes from an imperfect
     detector: shifted and rescaled with sigma S of its size (``lvs.objects.jitter_box``), and with
@@ -89,6 +119,8 @@ def make_controller(method: str, resolution: int, seed: int = 0):
         return Oracle()
     if method.startswith("ibvs"):
         return make_ibvs(method, seed)
+    if method.startswith("pbvs") and not Path(method.split("@")[0]).exists():
+        return make_pbvs(method, seed)
     path, *opts = method.split("@")
     if not Path(path).exists():
         raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")

@@ -92,7 +92,7 @@ def run(cfg: EvalConfig) -> dict:
     controllers = [make_controller(m, res, cfg.seed) for m, _ in noise]  # validate all before any work
     names = []
     for m, c, (_, det) in zip(cfg.methods, controllers, noise):
-        n = m if (m.startswith("oracle") or m.startswith("ibvs")) else c.name + detector_suffix(det)
+        n = c.name + detector_suffix(det) if isinstance(c, PolicyController) else m
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),

@@ -61,6 +61,9 @@ def benchmark(
 
     res["finetune"] = bench_finetune(seconds=max(seconds, 3.0))
     res["corr"] = bench_corr(seconds=max(seconds, 3.0))
+    from eval.pbvs import bench_pbvs
+
+    res["pbvs"] = bench_pbvs()
     text = json.dumps(res, indent=2)
     typer.echo(text)
     if out is not None:

@@ -1,0 +1,179 @@
+"""Depth-free position-based visual servoing (PBVS) from the planar essential matrix, as a Controller.
+
+The robot moves in the plane and its camera's axis is horizontal, so the goal camera differs from
+the current one by a yaw ``psi`` about the camera's y axis and a translation in the camera's x-z
+plane, ``t = (sin phi, 0, cos phi)`` up to scale. With ``gam = phi - psi`` the essential matrix is::
+
+    E = [[0, -cos phi, 0], [cos gam, 0, -sin gam], [0, sin phi, 0]]
+
+and each match ``(a1, b1) -> (a2, b2)`` (normalised image coordinates) gives one linear equation in
+``(sin phi, cos phi, cos gam, sin gam)``: ``b1 (sin phi - a2 cos phi) + b2 (a1 cos gam - sin gam) = 0``.
+Two degrees of freedom, against the five of a general essential matrix, so three matches are a
+sample. ``planar_essential`` fits it robustly: 3-point linear samples (256) ranked by the truncated
+Sampson error (MSAC) of 256 random matches, then least squares on all the inliers; a cheirality check (the inliers in front
+of both cameras) picks the sign of ``t``.
+
+From the fit, the goal's bearing ``alpha`` in the robot's frame and its heading ``psi`` are known,
+but not its distance. That is all the goal-frame unicycle law (K_alpha 1, K_beta -0.3, the
+oracle's) needs for the heading change, and every action moves 0.1 m: ``pbvs`` steers by it and
+needs no depth at all, where IBVS needs each feature's depth. It does not stop (success ends the
+episode); where no model fits (fewer than 6 matches), it keeps its last heading change.
+
+Features are IBVS's (``eval.ibvs``): ``gtdense`` (every ``dense_stride``-th pixel of the GT map),
+``corr:RUN`` (the learned estimator's map, read the same way) or keypoints (``sift``, ``orb``,
+``akaze``). Method names: ``pbvs`` (= ``pbvs-gtdense``), ``pbvs-sift``, ``pbvs-corr:RUN``, with
+options ``@thrPX``, ``@kbetaK``, ``@turnDEG`` and ``@strideN``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from eval.ibvs import IBVS
+from lvs.camera import Intrinsics
+from lvs.geometry import K_BETA, STEP_FORWARD, unicycle_command
+
+FEATURES = ("gtdense", "sift", "orb", "akaze")
+#: defaults: the Sampson threshold in px at 128x128 (scaled with the resolution; 1 px against 0.5
+#: and 2 on the 60 val episodes, README "A depth-free classical servo"), the RANSAC samples and the
+#: dense stride (chosen for speed: 6.5 ms per fit on one thread), and the largest turn (the action range)
+THRESHOLD_PX, ITERATIONS, DENSE_STRIDE, MAX_TURN = 1.0, 256, 2, math.pi / 4
+#: matches that rank the RANSAC's hypotheses (a random subset); the least squares uses them all
+SCORED = 256
+MIN_MATCHES = 6
+
+
+def _unit_pairs(V: np.ndarray) -> np.ndarray:
+    """Rows ``(sin phi, cos phi, cos gam, sin gam)`` with each pair scaled to unit length."""
+    a = np.linalg.norm(V[:, :2], axis=1, keepdims=True)
+    b = np.linalg.norm(V[:, 2:], axis=1, keepdims=True)
+    return np.concatenate([V[:, :2] / np.maximum(a, 1e-12), V[:, 2:] / np.maximum(b, 1e-12)], 1)
+
+
+def planar_essential(cur: np.ndarray, goal: np.ndarray, K: Intrinsics, threshold_px: float = THRESHOLD_PX,
+                     iterations: int = ITERATIONS, seed: int = 0) -> tuple[float, float, int] | None:
+    """``(psi, alpha, inliers)`` of matches ``cur -> goal`` (pixel positions ``(N, 2)``): the goal
+    camera's yaw relative to the current one (CCW positive), the bearing of its position in the
+    current robot frame (left positive), and the number of inliers; None below ``MIN_MATCHES``."""
+    n = len(cur)
+    if n < MIN_MATCHES:
+        return None
+    f = K.fx
+    a1, b1 = (cur[:, 0] - K.cx) / f, (cur[:, 1] - K.cy) / f
+    a2, b2 = (goal[:, 0] - K.cx) / f, (goal[:, 1] - K.cy) / f
+    M = np.stack([b1, -b1 * a2, b2 * a1, -b2], 1)
+
+    def sampson(V: np.ndarray, i=slice(None)) -> np.ndarray:  # (H, 4) -> (H, N) squared Sampson error of matches i, px^2
+        sp, cp, cg, sg = (V[:, k:k + 1] for k in range(4))
+        grad = (cp * b1[i]) ** 2 + (cg * a1[i] - sg) ** 2 + (cg * b2[i]) ** 2 + (sp - cp * a2[i]) ** 2
+        return (V @ M[i].T) ** 2 / np.maximum(grad, 1e-12) * f * f
+
+    rng = np.random.default_rng(seed)
+    samples = rng.integers(0, n, (iterations, 3))
+    while (dup := (samples[:, 0] == samples[:, 1]) | (samples[:, 0] == samples[:, 2]) | (samples[:, 1] == samples[:, 2])).any():
+        samples[dup] = rng.integers(0, n, (int(dup.sum()), 3))  # 3 distinct matches per sample
+    V = _unit_pairs(np.linalg.svd(M[samples], full_matrices=True)[2][:, -1, :])
+    ranked = slice(None) if n <= SCORED else rng.choice(n, SCORED, replace=False)  # hypotheses are ranked on a subset
+    best = V[int(np.argmin(np.minimum(sampson(V, ranked), threshold_px ** 2).sum(1)))]
+    inl = sampson(best[None])[0] < threshold_px ** 2
+    for _ in range(3):  # least squares on the inliers
+        if inl.sum() < 4:
+            break
+        best = _unit_pairs(np.linalg.svd(M[inl], full_matrices=False)[2][-1:])[0]
+        inl = sampson(best[None])[0] < threshold_px ** 2
+    sp, cp, cg, sg = best
+    phi, gam = math.atan2(sp, cp), math.atan2(sg, cg)
+    psi = math.atan2(math.sin(phi - gam), math.cos(phi - gam))
+    R = np.array([[math.cos(psi), 0, math.sin(psi)], [0, 1, 0], [-math.sin(psi), 0, math.cos(psi)]])
+    t = np.array([math.sin(phi), 0.0, math.cos(phi)])
+    x1 = np.stack([a1, b1, np.ones(n)], 1)[inl] @ R.T  # R x1
+    x2 = np.stack([a2, b2, np.ones(n)], 1)[inl]
+
+    def in_front(tt: np.ndarray) -> int:  # z1 from x2 ~ z1 R x1 + t, then both depths positive
+        c1, c2 = np.cross(x2, x1), -np.cross(x2, np.broadcast_to(tt, x2.shape))
+        z1 = (c1 * c2).sum(1) / np.maximum((c1 * c1).sum(1), 1e-12)
+        return int(np.sum((z1 > 0) & (z1 * x1[:, 2] + tt[2] > 0)))
+
+    if in_front(-t) > in_front(t):
+        t = -t
+    c = -R.T @ t  # the goal camera's centre in the current camera frame (x right, z forward)
+    return psi, math.atan2(-c[0], c[2]), int(inl.sum())
+
+
+class PBVS(IBVS):
+    """Depth-free PBVS on IBVS's feature sources (see the module docstring)."""
+
+    def __init__(self, features: str = "gtdense", threshold_px: float = THRESHOLD_PX, k_beta: float = K_BETA,
+                 max_turn: float = MAX_TURN, dense_stride: int = DENSE_STRIDE, iterations: int = ITERATIONS,
+                 seed: int = 0, corr_run: str | None = None):
+        if features not in FEATURES + ("corr",):
+            raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
+        super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run)
+        self.threshold_px, self.k_beta, self.iterations = threshold_px, k_beta, iterations
+        self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
+        self._turn = 0.0
+        self.last_fit: tuple[float, float, int] | None = None
+
+    def reset(self, episode) -> None:
+        super().reset(episode)
+        self._turn = 0.0
+
+    def command(self, obs: dict) -> tuple[float, float]:
+        cur, goal = self.matches(obs)
+        n = obs["rgb"].shape[0]
+        self.last_fit = planar_essential(cur, goal, self.K, self.threshold_px * n / 128, self.iterations, self.seed)
+        if self.last_fit is not None:
+            psi, alpha, _ = self.last_fit
+            target = (math.cos(alpha), math.sin(alpha), psi)  # unit distance: the law's turn needs only the angles
+            self._turn = unicycle_command((0.0, 0.0, 0.0), target, k_beta=self.k_beta, max_turn=self.max_turn)[1]
+        return STEP_FORWARD, self._turn
+
+
+def bench_pbvs(resolution: int = 128, reps: int = 30, seed: int = 0) -> dict:
+    """``lvs benchmark``'s ``pbvs`` block: ms per step of the planar-essential fit and of the whole
+    ``PBVS.command`` on the GT map of real rendered pairs (a curve of 0.5-1.5 m in the default train
+    scene), on one thread; the match count is that of the map at the default stride. The estimator's
+    own ms per pair is the ``corr`` block's."""
+    import time
+
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose
+    from lvs.proc import use_servo_threads
+
+    env = ServoNavEnv(scenes="train", resolution=resolution)
+    sid = env.scene_ids[0]
+    scene = env.world_for(sid).scene
+    rng = np.random.default_rng(seed)
+    ctrl, fit_ms, step_ms, matches = PBVS("gtdense"), [], [], []
+    threads = use_servo_threads()
+    try:
+        while len(step_ms) < reps:
+            start = scene.sample_free_pose(rng, 0.6)
+            if scene.free_distance_ahead(start, 2.0) < 2.0:
+                continue
+            goal = start
+            for a in rng.integers(2, 5, int(rng.integers(5, 15))):
+                goal = step_pose(goal, int(a))
+            obs, _ = env.reset(options={"episode": Episode(sid, start, goal)})
+            ctrl.reset(env.episode)
+            ctrl.act(obs, {})  # sets K
+            cur, tgt = ctrl.matches(obs)
+            if len(cur) < MIN_MATCHES:
+                continue
+            t0 = time.perf_counter()
+            planar_essential(cur, tgt, ctrl.K)
+            t1 = time.perf_counter()
+            ctrl.command(obs)
+            step_ms.append((time.perf_counter() - t1) * 1e3)
+            fit_ms.append((t1 - t0) * 1e3)
+            matches.append(len(cur))
+    finally:
+        env.close()
+        import torch
+
+        torch.set_num_threads(threads)
+    return {"fit_ms_median": round(float(np.median(fit_ms)), 2), "command_ms_median": round(float(np.median(step_ms)), 2),
+            "matches_median": int(np.median(matches)), "pairs": reps, "resolution": resolution}

@@ -1,0 +1,92 @@
+"""Depth-free PBVS: the planar essential matrix recovers the goal's yaw and bearing from exact and
+from outlier-ridden matches, and drives the real env to the goal on the GT map; bad method strings
+are user errors."""
+
+import math
+
+import numpy as np
+import pytest
+
+from eval.pbvs import PBVS, planar_essential
+from lvs.camera import project, renderer_intrinsics, world_to_camera
+from lvs.geometry import polar_errors, wrap
+
+
+def _scene_points(pose, n=200, seed=0):
+    rng = np.random.default_rng(seed)
+    d, lat, h = rng.uniform(1.5, 5, n), rng.uniform(-3, 3, n), rng.uniform(0.0, 1.5, n)
+    x, y, th = pose
+    return np.stack([x + d * math.cos(th) - lat * math.sin(th), y + d * math.sin(th) + lat * math.cos(th), h], 1)
+
+
+def _matches(pose, goal, K, n=200, seed=0):
+    pts = _scene_points(pose, n, seed)
+    a, b = world_to_camera(pts, pose), world_to_camera(pts, goal)
+    keep = (a[:, 2] > 0.2) & (b[:, 2] > 0.2)
+    return project(a[keep], K), project(b[keep], K)
+
+
+@pytest.mark.parametrize("goal", [(1.0, 0.3, 0.4), (0.8, -0.6, -0.7), (2.5, 0.2, 0.0), (0.6, 0.0, 0.3), (1.2, 0.9, 0.9)])
+def test_planar_essential_recovers_yaw_and_bearing(goal):
+    K = renderer_intrinsics(128)
+    pose = (0.0, 0.0, 0.0)
+    cur, tgt = _matches(pose, goal, K)
+    _, alpha, _ = polar_errors(pose, goal)
+    psi, bearing, inliers = planar_essential(cur, tgt, K)
+    assert psi == pytest.approx(wrap(goal[2] - pose[2]), abs=1e-3)
+    assert bearing == pytest.approx(alpha, abs=1e-3)
+    assert inliers == len(cur)
+    # a third of the matches replaced by random ones: RANSAC keeps the model
+    rng = np.random.default_rng(1)
+    bad = rng.random(len(cur)) < 1 / 3
+    noisy = tgt.copy()
+    noisy[bad] = rng.uniform(0, 128, (bad.sum(), 2))
+    noisy[~bad] += rng.normal(0, 0.3, ((~bad).sum(), 2))
+    psi, bearing, inliers = planar_essential(cur, noisy, K)
+    assert abs(wrap(psi - (goal[2] - pose[2]))) < math.radians(2) and abs(wrap(bearing - alpha)) < math.radians(4)
+    assert inliers < len(cur) - bad.sum() // 2  # most random matches are rejected (some fall near their epipolar line)
+
+
+def test_planar_essential_is_deterministic_and_refuses_too_few_matches():
+    K = renderer_intrinsics(128)
+    cur, tgt = _matches((0.0, 0.0, 0.0), (1.0, 0.2, 0.3), K)
+    tgt = tgt + np.random.default_rng(0).normal(0, 1.0, tgt.shape)
+    assert planar_essential(cur, tgt, K, seed=3) == planar_essential(cur, tgt, K, seed=3)
+    assert planar_essential(cur[:5], tgt[:5], K) is None
+
+
+def test_pbvs_on_the_gt_map_reaches_the_goal_in_the_env():
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose
+    from lvs.rollout import run_episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    rng = np.random.default_rng(4)
+    scene = env.world_for("textured_0000").scene
+    while True:
+        start = scene.sample_free_pose(rng, 0.6)
+        if scene.free_distance_ahead(start, 2.0) >= 2.0:
+            break
+    goal = start
+    for a in [3, 4, 4, 3, 3, 2, 3, 3, 3, 3, 4]:  # a curve to the left, about 1.1 m
+        goal = step_pose(goal, a)
+    ctrl = PBVS("gtdense")
+    rec = run_episode(env, ctrl, Episode("textured_0000", start, goal))
+    env.close()
+    assert ctrl.last_fit is not None and rec.success, rec
+
+
+def test_pbvs_method_strings_and_bad_ones():
+    from eval.methods import make_controller, make_pbvs
+    from lvs.errors import UserError
+
+    c = make_pbvs("pbvs@thr2@kbeta0@turn12@stride4")
+    assert (c.features, c.threshold_px, c.k_beta, c.dense_stride) == ("gtdense", 2.0, 0.0, 4)
+    assert c.max_turn == pytest.approx(math.radians(12)) and c.name == "pbvs@thr2@kbeta0@turn12@stride4"
+    assert make_controller("pbvs-sift", 128).features == "sift"
+    for bad in ("pbvs-gt4", "pbvs@thr0", "pbvs@turn90", "pbvs@blur", "pbvs-corr:", "pbvs-nodepth"):
+        with pytest.raises(UserError):
+            make_pbvs(bad)
+    with pytest.raises(UserError, match="not a run directory"):
+        make_pbvs("pbvs-corr:no/such/run")
