@@ -90,3 +90,10 @@ def test_pbvs_method_strings_and_bad_ones():
             make_pbvs(bad)
     with pytest.raises(UserError, match="not a run directory"):
         make_pbvs("pbvs-corr:no/such/run")
+
+
+def test_pbvs_benchmark_times_real_gt_map_matches():
+    from eval.pbvs import MIN_MATCHES, bench_pbvs
+
+    b = bench_pbvs(reps=2)
+    assert b["fit_ms_median"] > 0 and b["command_ms_median"] > 0 and b["matches_median"] >= MIN_MATCHES and b["pairs"] == 2
