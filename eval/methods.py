@@ -123,7 +123,7 @@ def make_controller(method: str, resolution: int, seed: int = 0):
         return make_pbvs(method, seed)
     path, *opts = method.split("@")
     if not Path(path).exists():
-        raise UserError(f"unknown method {method!r}: not oracle, an IBVS variant, or an existing run directory (see lvs eval --help)")
+        raise UserError(f"unknown method {method!r}: not oracle, an IBVS or PBVS variant, or an existing run directory (see lvs eval --help)")
     from lvs.sources import CorrespondenceSource
     from train.policy import PolicyController
 
