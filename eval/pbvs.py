@@ -151,9 +151,7 @@ def bench_pbvs(resolution: int = 128, reps: int = 30, seed: int = 0) -> dict:
     threads = use_servo_threads()
     try:
         while len(step_ms) < reps:
-            start = scene.sample_free_pose(rng, 0.6)
-            if scene.free_distance_ahead(start, 2.0) < 2.0:
-                continue
+            start = scene.sample_open_pose(rng, 0.6, 2.0)
             goal = start
             for a in rng.integers(2, 5, int(rng.integers(5, 15))):
                 goal = step_pose(goal, int(a))

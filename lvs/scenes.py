@@ -168,6 +168,15 @@ class Scene:
         y += rng.uniform(-0.5, 0.5) * OCC_RESOLUTION
         return (float(x), float(y), float(rng.uniform(-math.pi, math.pi)))
 
+    def sample_open_pose(self, rng: np.random.Generator, clearance: float, ahead: float, tries: int = 10_000):
+        """A free pose (``sample_free_pose``) with ``ahead`` metres of open floor along its heading;
+        the draws are those of ``sample_free_pose`` repeated, so a seed gives the same pose."""
+        for _ in range(tries):
+            pose = self.sample_free_pose(rng, clearance)
+            if self.free_distance_ahead(pose, ahead) >= ahead:
+                return pose
+        raise RuntimeError(f"scene {self.scene_id}: no free pose with {ahead} m open ahead in {tries} draws")
+
     def free_distance_ahead(self, pose, max_dist: float = 4.0, radius: float = ROBOT_RADIUS) -> float:
         """How far the disc can drive straight along the pose's heading before colliding."""
         x, y, th = pose

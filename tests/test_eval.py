@@ -55,9 +55,7 @@ def test_ibvs_gt_converges_on_easy_episodes():
     while n < 8:
         sid = env.scene_ids[n % len(env.scene_ids)]
         scene = env.world_for(sid).scene
-        start = scene.sample_free_pose(rng, 0.6)
-        if scene.free_distance_ahead(start, 2.0) < 2.0:
-            continue
+        start = scene.sample_open_pose(rng, 0.6, 2.0)
         goal = start
         for a in [3] * int(rng.integers(5, 12)) + [int(rng.choice([2, 4]))]:
             goal = step_pose(goal, a)

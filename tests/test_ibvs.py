@@ -81,10 +81,7 @@ def test_ibvs_continuous_execution_drives_the_env(textured_scene):
     env = ServoNavEnv(scenes="train", resolution=128)
     rng = np.random.default_rng(4)
     scene = env.world_for("nontextured_0000").scene
-    while True:
-        start = scene.sample_free_pose(rng, 0.6)
-        if scene.free_distance_ahead(start, 2.0) >= 2.0:
-            break
+    start = scene.sample_open_pose(rng, 0.6, 2.0)
     goal = start
     for a in [3] * 8 + [4]:
         goal = step_pose(goal, a)

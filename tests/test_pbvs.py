@@ -64,10 +64,7 @@ def test_pbvs_on_the_gt_map_reaches_the_goal_in_the_env():
     env = ServoNavEnv(scenes="train", resolution=128)
     rng = np.random.default_rng(4)
     scene = env.world_for("textured_0000").scene
-    while True:
-        start = scene.sample_free_pose(rng, 0.6)
-        if scene.free_distance_ahead(start, 2.0) >= 2.0:
-            break
+    start = scene.sample_open_pose(rng, 0.6, 2.0)
     goal = start
     for a in [3, 4, 4, 3, 3, 2, 3, 3, 3, 3, 4]:  # a curve to the left, about 1.1 m
         goal = step_pose(goal, a)

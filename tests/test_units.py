@@ -61,10 +61,7 @@ def test_d_polar_has_one_definition_for_poses_and_arrays():
 
 # ---------------------------------------------------------------------------- oracle
 def _open_pose(scene, rng, ahead=2.5):
-    while True:
-        p = scene.sample_free_pose(rng, 0.9)
-        if scene.free_distance_ahead(p, ahead) >= ahead:
-            return p
+    return scene.sample_open_pose(rng, 0.9, ahead)
 
 
 def test_oracle_goes_straight_to_a_goal_ahead_and_turns_toward_one_aside():
