@@ -104,6 +104,7 @@ class IBVS:
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
                  max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None, corr_run: str | None = None):
         self._estimator = None
+        self.corr_threshold = 0.5  # the estimator's co-visibility threshold (PBVS's @validP)
         if features == "corr":
             from lvs.corrnet import read_config
 
@@ -149,7 +150,8 @@ class IBVS:
             if self._estimator is None:
                 from lvs.corrnet import Estimator
 
-                self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:")
+                self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:",
+                                            threshold=self.corr_threshold)
             cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"])
         else:
             cmap = obs["correspondence"]

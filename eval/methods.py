@@ -64,7 +64,7 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
-PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map)"
+PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1)"
 
 
 def make_pbvs(method: str, seed: int = 0):
@@ -80,15 +80,18 @@ def make_pbvs(method: str, seed: int = 0):
                         "and pbvs-corr:CORR_RUN")
     kw: dict = {}
     names = {"thr": ("threshold_px", float), "kbeta": ("k_beta", float), "turn": ("max_turn", lambda x: math.radians(float(x))),
-             "stride": ("dense_stride", int)}
+             "stride": ("dense_stride", int), "valid": ("valid", float)}
     for o in opts:
-        m = re.fullmatch(r"(thr|kbeta|turn|stride)(-?\d+\.?\d*|-?\.\d+)", o)
+        m = re.fullmatch(r"(thr|kbeta|turn|stride|valid)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown PBVS option @{o} in {method!r}; use {PBVS_OPTIONS}")
         key, conv = names[m.group(1)]
         kw[key] = conv(m.group(2))
-    if not (kw.get("threshold_px", 1) > 0 and 0 < kw.get("max_turn", 0.1) <= math.pi / 4 and kw.get("dense_stride", 1) >= 1):
-        raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1")
+    if not (kw.get("threshold_px", 1) > 0 and 0 < kw.get("max_turn", 0.1) <= math.pi / 4 and kw.get("dense_stride", 1) >= 1
+            and 0 < kw.get("valid", 0.5) < 1):
+        raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1, 0 < @valid < 1")
+    if "valid" in kw and corr_run is None:
+        raise UserError(f"@valid in {method!r} thresholds the estimator's co-visibility; it needs pbvs-corr:CORR_RUN")
     ctrl = PBVS("corr" if corr_run else feat, seed=seed, corr_run=corr_run, **kw)
     ctrl.name = method
     return ctrl

@@ -22,7 +22,8 @@ episode); where no model fits (fewer than 6 matches), it keeps its last heading 
 Features are IBVS's (``eval.ibvs``): ``gtdense`` (every ``dense_stride``-th pixel of the GT map),
 ``corr:RUN`` (the learned estimator's map, read the same way) or keypoints (``sift``, ``orb``,
 ``akaze``). Method names: ``pbvs`` (= ``pbvs-gtdense``), ``pbvs-sift``, ``pbvs-corr:RUN``, with
-options ``@thrPX``, ``@kbetaK``, ``@turnDEG`` and ``@strideN``.
+options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN`` and, on ``corr:RUN``, ``@validP`` (the
+estimator's co-visibility threshold, 0.5 by default).
 """
 
 from __future__ import annotations
@@ -107,11 +108,12 @@ class PBVS(IBVS):
 
     def __init__(self, features: str = "gtdense", threshold_px: float = THRESHOLD_PX, k_beta: float = K_BETA,
                  max_turn: float = MAX_TURN, dense_stride: int = DENSE_STRIDE, iterations: int = ITERATIONS,
-                 seed: int = 0, corr_run: str | None = None):
+                 seed: int = 0, corr_run: str | None = None, valid: float = 0.5):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
         super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run)
         self.threshold_px, self.k_beta, self.iterations = threshold_px, k_beta, iterations
+        self.corr_threshold = float(valid)  # corr: keep the estimator's matches with co-visibility above it
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0
         self.last_fit: tuple[float, float, int] | None = None

@@ -82,7 +82,8 @@ def test_pbvs_method_strings_and_bad_ones():
     assert (c.features, c.threshold_px, c.k_beta, c.dense_stride) == ("gtdense", 2.0, 0.0, 4)
     assert c.max_turn == pytest.approx(math.radians(12)) and c.name == "pbvs@thr2@kbeta0@turn12@stride4"
     assert make_controller("pbvs-sift", 128).features == "sift"
-    for bad in ("pbvs-gt4", "pbvs@thr0", "pbvs@turn90", "pbvs@blur", "pbvs-corr:", "pbvs-nodepth"):
+    for bad in ("pbvs-gt4", "pbvs@thr0", "pbvs@turn90", "pbvs@blur", "pbvs-corr:", "pbvs-nodepth", "pbvs@valid0.7",
+                "pbvs-corr:models/corr-128@valid1.5"):
         with pytest.raises(UserError):
             make_pbvs(bad)
     with pytest.raises(UserError, match="not a run directory"):
@@ -94,3 +95,27 @@ def test_pbvs_benchmark_times_real_gt_map_matches():
 
     b = bench_pbvs(reps=2)
     assert b["fit_ms_median"] > 0 and b["command_ms_median"] > 0 and b["matches_median"] >= MIN_MATCHES and b["pairs"] == 2
+
+
+def test_pbvs_valid_option_thresholds_the_estimators_matches():
+    """``@validP`` reaches the estimator: on a real rendered pair, a higher co-visibility threshold
+    keeps a subset of the matches."""
+    from eval.methods import make_pbvs
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    scene = env.world_for("textured_0000").scene
+    start = scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    goal = step_pose(step_pose(start, 3), 3)
+    obs, _ = env.reset(options={"episode": Episode("textured_0000", start, goal)})
+    env.close()
+    counts = []
+    for opt in ("", "@valid0.9"):
+        c = make_pbvs("pbvs-corr:models/corr-128" + opt)
+        c.reset(env.episode)
+        counts.append(len(c.matches(obs)[0]))
+        assert c._estimator.threshold == (0.9 if opt else 0.5)
+    assert 0 < counts[1] < counts[0], counts
+
