@@ -35,6 +35,7 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     assert "object reached" in objects and "test-object-64" in objects
     assert any(line.startswith("| finetune-lvs-mixed/best |") and "| 2 |" in line for line in objects.splitlines())
     assert "objects-view" in md
+    assert "rgb-pbvs" in md and "pbvs-corr:" in md  # the depth-free PBVS on the estimate
     assert "rgb-dagger" in md and (out / "datasets" / "train-drv4-64").exists()  # the images-only DAgger rounds
     assert "rgb-tune" in md and (out / "runs" / "tune-lvs-rgb-drv4-s1" / "corr" / "model.safetensors").exists()  # tuned together
     again = _lvs("reproduce", "--scale", "smoke", "--out", out)

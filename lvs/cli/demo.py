@@ -57,10 +57,12 @@ def demo(
     from eval.corrsuite import markdown
 
     typer.echo(markdown(cres), nl=False)
-    typer.echo("[demo] eval on the held-out test episodes (the @corr rows see RGB only: the estimator's map, no depth)")
+    typer.echo("[demo] eval on the held-out test episodes (the @corr and pbvs-corr rows see RGB only: the estimator's map, no depth; "
+               "pbvs-corr steers by the planar essential matrix of the estimated matches)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
-                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}"],
+                                       f"{ft_dir}/best", f"{ft_dir}@corr:{corr}",
+                                       f"pbvs-corr:{corr}-ft@kbeta-0.1"],  # depth-free PBVS on the estimate; estimator and K_beta chosen on val (README)
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")

@@ -117,6 +117,9 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                    *method_args([ft("lvs-rgb", k) / "best" for k in s.seeds]),
                                    *method_args([f"{ft('lvs', k) / 'best'}@corr:{corr}" for k in s.seeds]),  # GT-trained, on the estimate
                                    "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
+        # depth-free PBVS on the estimate (K_beta chosen on val, README) and on the GT map
+        steps.append(("eval-rgb-pbvs", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-pbvs", "--video", 2,
+                                        "--method", f"pbvs-corr:{corr}@kbeta-0.1", "--method", "pbvs"]))
     # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
     if s.objects and s.corr_steps:  # DAgger for the images-only policy, first driven by the wider mixed-goal seed 0 on the estimate
@@ -138,7 +141,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
                                                                           for k in s.seeds] + rgb
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
-                              *(("rgb",) if s.corr_steps else ()))]
+                              *(("rgb", "rgb-pbvs") if s.corr_steps else ()))]
     if s.objects:
         evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch", ev / "rgb-dagger", ev / "rgb-tune") if s.corr_steps else ())]
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
