@@ -240,7 +240,7 @@ def _run_step(out: Path, done_file: Path, scale: str, name: str, args: list[str]
 
 def reproduce(
     out: Annotated[Path, typer.Option(help="Folder for the datasets, runs, evaluations and the report.")] = Path("out/reproduce"),
-    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (5 min).")] = "paper",
+    scale: Annotated[str, typer.Option(help="paper (the README's tables, ~7 h here, estimated), session (~2 h, estimated) or smoke (~26 min: the machinery end to end).")] = "paper",
     workers: Annotated[int, typer.Option(help="Datagen worker processes.")] = 2,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print the commands and stop.")] = False,
     only: Annotated[Optional[list[str]], typer.Option(help="Run only the steps whose name matches this glob (repeatable), e.g. 'eval-*'; --dry-run lists the names.")] = None,
