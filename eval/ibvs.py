@@ -102,9 +102,10 @@ class IBVS:
     def __init__(self, features: str = "gt4", depth: str = "gtdepth", gain: float | None = None, seed: int = 0,
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
-                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None, corr_run: str | None = None):
+                 max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None, corr_run: str | None = None,
+                 corr_threshold: float = 0.5):
         self._estimator = None
-        self.corr_threshold = 0.5  # the estimator's co-visibility threshold (PBVS's @validP)
+        self.corr_threshold = float(corr_threshold)  # corr: the estimator's co-visibility threshold (PBVS's @validP)
         if features == "corr":
             from lvs.corrnet import read_config
 

@@ -111,9 +111,9 @@ class PBVS(IBVS):
                  seed: int = 0, corr_run: str | None = None, valid: float = 0.5):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
-        super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run)
+        super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run,
+                         corr_threshold=valid)
         self.threshold_px, self.k_beta, self.iterations = threshold_px, k_beta, iterations
-        self.corr_threshold = float(valid)  # corr: keep the estimator's matches with co-visibility above it
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0
         self.last_fit: tuple[float, float, int] | None = None
