@@ -17,12 +17,11 @@ from lvs.sim import World
 
 def _pair(scene, rng):
     """A start pose with room ahead and a goal a few actions away."""
-    while True:
-        start = scene.sample_open_pose(rng, 0.5, 1.5)
-        goal = start
-        for a in rng.integers(2, 5, size=int(rng.integers(3, 8))):
-            goal = step_pose(goal, int(a))
-        return start, goal
+    start = scene.sample_open_pose(rng, 0.5, 1.5)
+    goal = start
+    for a in rng.integers(2, 5, size=int(rng.integers(3, 8))):
+        goal = step_pose(goal, int(a))
+    return start, goal
 
 
 def _photometric_error(cur, goal_rgb, cmap):
