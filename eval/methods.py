@@ -64,12 +64,13 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
-PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1)"
+PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1), @odo or @odoSIGMA (fuse the episode's fits with the odometry; SIGMA the fit noise in degrees, 6 by default)"
 
 
 def make_pbvs(method: str, seed: int = 0):
     """``pbvs[-FEATURES][@option...]``: depth-free PBVS (``eval.pbvs``) on ``gtdense`` (the default),
     keypoints, or the learned estimator's map ``corr:CORR_RUN``, e.g. ``pbvs-corr:models/corr-128@thr2``."""
+    from eval.goalfilter import SIGMA_DEG
     from eval.pbvs import FEATURES as PBVS_FEATURES, PBVS
 
     base, *opts = method.split("@")
@@ -80,16 +81,19 @@ def make_pbvs(method: str, seed: int = 0):
                         "and pbvs-corr:CORR_RUN")
     kw: dict = {}
     names = {"thr": ("threshold_px", float), "kbeta": ("k_beta", float), "turn": ("max_turn", lambda x: math.radians(float(x))),
-             "stride": ("dense_stride", int), "valid": ("valid", float)}
+             "stride": ("dense_stride", int), "valid": ("valid", float), "odo": ("odo_sigma", float)}
     for o in opts:
-        m = re.fullmatch(r"(thr|kbeta|turn|stride|valid)(-?\d+\.?\d*|-?\.\d+)", o)
+        if o == "odo":
+            o = f"odo{SIGMA_DEG}"
+        m = re.fullmatch(r"(thr|kbeta|turn|stride|valid|odo)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown PBVS option @{o} in {method!r}; use {PBVS_OPTIONS}")
         key, conv = names[m.group(1)]
         kw[key] = conv(m.group(2))
     if not (kw.get("threshold_px", 1) > 0 and 0 < kw.get("max_turn", 0.1) <= math.pi / 4 and kw.get("dense_stride", 1) >= 1
-            and 0 < kw.get("valid", 0.5) < 1):
-        raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1, 0 < @valid < 1")
+            and 0 < kw.get("valid", 0.5) < 1 and kw.get("odo_sigma", 1) > 0):
+        raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1, 0 < @valid < 1, "
+                        "@odo > 0")
     if "valid" in kw and corr_run is None:
         raise UserError(f"@valid in {method!r} thresholds the estimator's co-visibility; it needs pbvs-corr:CORR_RUN")
     ctrl = PBVS("corr" if corr_run else feat, seed=seed, corr_run=corr_run, **kw)

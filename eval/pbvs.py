@@ -22,8 +22,10 @@ episode); where no model fits (fewer than 6 matches), it keeps its last heading 
 Features are IBVS's (``eval.ibvs``): ``gtdense`` (every ``dense_stride``-th pixel of the GT map),
 ``corr:RUN`` (the learned estimator's map, read the same way) or keypoints (``sift``, ``orb``,
 ``akaze``). Method names: ``pbvs`` (= ``pbvs-gtdense``), ``pbvs-sift``, ``pbvs-corr:RUN``, with
-options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN`` and, on ``corr:RUN``, ``@validP`` (the
-estimator's co-visibility threshold, 0.5 by default).
+options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN``, on ``corr:RUN`` ``@validP`` (the
+estimator's co-visibility threshold, 0.5 by default), and ``@odo`` / ``@odoSIGMA``: steer by the
+fits of the whole episode fused with the robot's odometry (``eval.goalfilter``; SIGMA the fit's
+angular noise in degrees, 6 by default) instead of by the last fit alone.
 """
 
 from __future__ import annotations
@@ -32,9 +34,11 @@ import math
 
 import numpy as np
 
+from eval.goalfilter import GoalFilter
 from eval.ibvs import IBVS
+from lvs.controllers import STOP, Motion
 from lvs.camera import Intrinsics
-from lvs.geometry import K_BETA, STEP_FORWARD, unicycle_command
+from lvs.geometry import HEADING_OFFSETS, K_BETA, STEP_FORWARD, unicycle_command
 
 FEATURES = ("gtdense", "sift", "orb", "akaze")
 #: defaults: the Sampson threshold in px at 128x128 (scaled with the resolution; 1 px against 0.5
@@ -108,7 +112,7 @@ class PBVS(IBVS):
 
     def __init__(self, features: str = "gtdense", threshold_px: float = THRESHOLD_PX, k_beta: float = K_BETA,
                  max_turn: float = MAX_TURN, dense_stride: int = DENSE_STRIDE, iterations: int = ITERATIONS,
-                 seed: int = 0, corr_run: str | None = None, valid: float = 0.5):
+                 seed: int = 0, corr_run: str | None = None, valid: float = 0.5, odo_sigma: float | None = None):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
         super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run,
@@ -117,20 +121,39 @@ class PBVS(IBVS):
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0
         self.last_fit: tuple[float, float, int] | None = None
+        self.filter = GoalFilter(odo_sigma) if odo_sigma is not None else None  # @odo: fuse the fits over the episode
 
     def reset(self, episode) -> None:
         super().reset(episode)
         self._turn = 0.0
+        if self.filter is not None:
+            self.filter.reset()
 
     def command(self, obs: dict) -> tuple[float, float]:
         cur, goal = self.matches(obs)
         n = obs["rgb"].shape[0]
         self.last_fit = planar_essential(cur, goal, self.K, self.threshold_px * n / 128, self.iterations, self.seed)
-        if self.last_fit is not None:
+        if self.filter is not None and self.last_fit is not None:
+            self.filter.update(self.last_fit[1], self.last_fit[0])
+        est = self.filter.estimate() if self.filter is not None else None
+        if est is not None:
+            alpha, psi = est
+            self._turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_beta=self.k_beta,
+                                          max_turn=self.max_turn)[1]
+        elif self.last_fit is not None:
             psi, alpha, _ = self.last_fit
             target = (math.cos(alpha), math.sin(alpha), psi)  # unit distance: the law's turn needs only the angles
             self._turn = unicycle_command((0.0, 0.0, 0.0), target, k_beta=self.k_beta, max_turn=self.max_turn)[1]
         return STEP_FORWARD, self._turn
+
+    def act(self, observation: dict, info: dict):
+        a = super().act(observation, info)
+        if self.filter is not None:  # the odometry of the step about to be executed (as the env clips it)
+            if isinstance(a, Motion):
+                self.filter.move(min(max(a.forward, 0.0), STEP_FORWARD), min(max(a.heading_offset, -math.pi / 4), math.pi / 4))
+            elif a != STOP:
+                self.filter.move(STEP_FORWARD, HEADING_OFFSETS[int(a)])
+        return a
 
 
 def bench_pbvs(resolution: int = 128, reps: int = 30, seed: int = 0) -> dict:

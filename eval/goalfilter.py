@@ -1,0 +1,108 @@
+"""A robust, odometry-aided filter of the goal's pose for depth-free PBVS (``pbvs...@odo``).
+
+Each step's planar-essential fit (``eval.pbvs.planar_essential``) gives the goal's bearing
+``alpha`` and relative heading ``psi`` from the two images alone, and with a learned estimator's
+map many single fits are wrong (README "Servoing from images alone": about half the frames give a
+bearing more than 10 degrees off). The robot, though, knows the motions it commanded: each step
+rotates by the executed heading offset, then moves 0.1 m. In the frame of the episode's first pose
+(the *odometry frame*) the goal is a fixed pose ``(gx, gy, g_theta)``, so every fit is one more
+measurement of the same thing, and the bearings taken from different places triangulate its
+position (its distance included, which no single fit has).
+
+The posterior is kept on grids, as a histogram filter (no sampling, so deterministic):
+
+- the position ``(gx, gy)`` on a square grid (``cell`` m, within ``radius`` m of the start);
+- the heading ``g_theta`` on ``bins`` bins of the circle, independently of the position.
+
+A fit's likelihood is a mixture of a von Mises density of width ``sigma`` about the measured angle
+and a uniform outlier share ``outlier``, so a wrong fit flattens the posterior a little instead of
+moving it. The command then uses the posterior's *mode* of the bearing seen from the current pose
+(the marginal over the position grid, binned) and of the heading, each refined by the circular mean
+of its ``window`` about the mode.
+
+The odometry here is the commanded motion, which the simulator executes exactly; on a robot it would
+be wheel odometry, whose drift over an episode's few metres is small against the fits' errors.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lvs.geometry import move_pose
+
+SIGMA_DEG, OUTLIER, RADIUS, CELL, BINS, WINDOW_DEG = 6.0, 0.5, 6.0, 0.05, 360, 10.0
+
+
+class GoalFilter:
+    """Histogram filter of a static goal pose in the odometry frame (see the module docstring)."""
+
+    def __init__(self, sigma_deg: float = SIGMA_DEG, outlier: float = OUTLIER, radius: float = RADIUS,
+                 cell: float = CELL, bins: int = BINS, window_deg: float = WINDOW_DEG):
+        if not (sigma_deg > 0 and 0 <= outlier < 1 and radius > 0 and cell > 0 and bins >= 8):
+            raise ValueError(f"GoalFilter needs sigma > 0, 0 <= outlier < 1, radius, cell > 0, bins >= 8; got "
+                             f"{sigma_deg}, {outlier}, {radius}, {cell}, {bins}")
+        self.kappa = 1.0 / math.radians(sigma_deg) ** 2
+        self.outlier = float(outlier)
+        c = np.arange(-radius + cell / 2, radius, cell)
+        gx, gy = np.meshgrid(c, c, indexing="ij")
+        inside = gx ** 2 + gy ** 2 <= radius ** 2
+        self.gx, self.gy = gx[inside], gy[inside]
+        self.headings = (np.arange(bins) + 0.5) * (2 * math.pi / bins) - math.pi
+        self.bins, self.window = int(bins), math.radians(window_deg)
+        self.reset()
+
+    def reset(self) -> None:
+        self.pose = (0.0, 0.0, 0.0)
+        self.log_pos = np.zeros(self.gx.shape)
+        self.log_head = np.zeros(self.bins)
+        self.updates = 0
+
+    def move(self, forward: float, heading_offset: float) -> None:
+        """The robot executed a step: rotate by ``heading_offset``, then ``forward`` m (as ``move_pose``)."""
+        self.pose = move_pose(self.pose, forward, heading_offset)
+
+    def _log_like(self, d: np.ndarray) -> np.ndarray:
+        """Log of the robust angular likelihood of errors ``d`` (rad; any multiple of 2 pi)."""
+        k = self.kappa
+        inlier = (1 - self.outlier) * math.sqrt(k / (2 * math.pi)) * np.exp(k * (np.cos(d) - 1.0))
+        return np.log(inlier + self.outlier / (2 * math.pi))
+
+    def _bearings(self) -> np.ndarray:
+        x, y, th = self.pose
+        return np.arctan2(self.gy - y, self.gx - x) - th
+
+    def update(self, alpha: float, psi: float) -> None:
+        """One fit: the goal's bearing ``alpha`` and relative heading ``psi`` from the current pose."""
+        self.log_pos += self._log_like(self._bearings() - alpha)
+        self.log_head += self._log_like(self.headings - (self.pose[2] + psi))
+        self.updates += 1
+
+    def _mode(self, angles: np.ndarray, weights: np.ndarray) -> float:
+        """The circular mode of weighted ``angles``: the heaviest bin, refined by the weighted
+        circular mean of the angles within ``window`` of it."""
+        width = 2 * math.pi / self.bins
+        idx = np.floor((np.mod(angles + math.pi, 2 * math.pi)) / width).astype(np.int64) % self.bins
+        hist = np.bincount(idx, weights=weights, minlength=self.bins)
+        k = max(1, int(round(self.window / width)))
+        smooth = sum(np.roll(hist, s) for s in range(-k, k + 1))  # the window's mass about each bin
+        centre = (int(np.argmax(smooth)) + 0.5) * width - math.pi
+        near = np.cos(angles - centre) >= math.cos(self.window)
+        w = weights * near
+        return math.atan2(float((w * np.sin(angles)).sum()), float((w * np.cos(angles)).sum()))
+
+    def estimate(self) -> tuple[float, float] | None:
+        """``(alpha, psi)`` of the posterior's modes in the current robot frame; None before any update."""
+        if self.updates == 0:
+            return None
+        p = np.exp(self.log_pos - self.log_pos.max())
+        alpha = self._mode(self._bearings(), p)
+        h = np.exp(self.log_head - self.log_head.max())
+        psi = self._mode(self.headings - self.pose[2], h)
+        return alpha, psi
+
+    def position(self) -> tuple[float, float]:
+        """The posterior's most likely cell for the goal's position in the odometry frame (a diagnostic)."""
+        i = int(np.argmax(self.log_pos))
+        return float(self.gx[i]), float(self.gy[i])

@@ -1,0 +1,84 @@
+"""The odometry-aided goal filter of PBVS ``@odo``: from fits of which half are wrong it recovers the
+goal's bearing, heading and position (the last fit alone does not), and ``pbvs@odo`` drives the
+real env to the goal on the GT map, moving its odometry exactly as the env moves the robot."""
+
+import math
+
+import numpy as np
+import pytest
+
+from eval.goalfilter import GoalFilter
+from lvs.geometry import move_pose, wrap
+
+
+def _relative(pose, goal):
+    """The true ``(alpha, psi)`` of ``goal`` seen from ``pose``."""
+    x, y, th = pose
+    return wrap(math.atan2(goal[1] - y, goal[0] - x) - th), wrap(goal[2] - th)
+
+
+def test_filter_recovers_the_goal_from_fits_half_of_them_outliers():
+    rng = np.random.default_rng(0)
+    goal = (2.0, 1.2, 0.6)
+    f = GoalFilter()
+    pose = (0.0, 0.0, 0.0)
+    errors_last = []
+    for step in range(14):
+        alpha, psi = _relative(pose, goal)
+        if rng.random() < 0.5:  # an outlier fit: any angles
+            meas = rng.uniform(-math.pi, math.pi, 2)
+        else:
+            meas = (alpha + rng.normal(0, math.radians(3)), psi + rng.normal(0, math.radians(3)))
+        f.update(*meas)
+        est = f.estimate()
+        errors_last.append(abs(wrap(meas[0] - alpha)))
+        assert est is not None
+        turn = 0.0 if step < 10 else float(np.clip(est[0], -0.4, 0.4))  # past the goal's side first: it triangulates
+        pose = move_pose(pose, 0.1, turn)
+        f.move(0.1, turn)
+    a_hat, p_hat = f.estimate()
+    alpha, psi = _relative(pose, goal)
+    assert abs(wrap(a_hat - alpha)) < math.radians(4) and abs(wrap(p_hat - psi)) < math.radians(4)
+    gx, gy = f.position()
+    assert math.hypot(gx - goal[0], gy - goal[1]) < 0.6  # triangulated: no single fit has the distance
+    assert max(errors_last) > math.radians(30)  # the last fit alone was badly wrong at times
+
+
+def test_filter_before_any_fit_and_bad_settings():
+    f = GoalFilter()
+    assert f.estimate() is None
+    f.update(0.3, -0.2)
+    a, p = f.estimate()
+    assert a == pytest.approx(0.3, abs=0.02) and p == pytest.approx(-0.2, abs=0.02)
+    f.reset()
+    assert f.estimate() is None and f.pose == (0.0, 0.0, 0.0)
+    for bad in ({"sigma_deg": 0}, {"outlier": 1.0}, {"bins": 4}):
+        with pytest.raises(ValueError):
+            GoalFilter(**bad)
+
+
+def test_pbvs_odo_reaches_the_goal_and_tracks_the_env_pose():
+    from eval.methods import make_pbvs
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose
+    from lvs.rollout import run_episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    scene = env.world_for("textured_0000").scene
+    start = scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    goal = start
+    for a in [3, 4, 4, 3, 3, 2, 3, 3, 3, 3, 4]:  # a curve to the left, about 1.1 m
+        goal = step_pose(goal, a)
+    ctrl = make_pbvs("pbvs@odo")
+    assert ctrl.filter is not None and make_pbvs("pbvs@odo3").filter.kappa == pytest.approx(1 / math.radians(3) ** 2)
+    rec = run_episode(env, ctrl, Episode("textured_0000", start, goal))
+    # the odometry frame is the start pose: the filter's pose is the env's, expressed in it
+    x, y, th = env.pose
+    dx, dy = x - start[0], y - start[1]
+    c, s = math.cos(start[2]), math.sin(start[2])
+    fx, fy, fth = ctrl.filter.pose
+    env.close()
+    assert rec.success, rec
+    assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
+    assert abs(wrap(fth - (th - start[2]))) < 1e-6
