@@ -103,9 +103,10 @@ class IBVS:
                  dense_stride: int = 4, continuous: bool = False, stop_mse: float | None = None,
                  margin_px: float = DEFAULT_MARGIN_PX, grid: int = DEFAULT_GRID, min_v: float = DEFAULT_MIN_V,
                  max_turn: float = DEFAULT_MAX_TURN, median_depth: bool | None = None, corr_run: str | None = None,
-                 corr_threshold: float = 0.5):
+                 corr_threshold: float = 0.5, corr_mirror: bool = False):
         self._estimator = None
         self.corr_threshold = float(corr_threshold)  # corr: the estimator's co-visibility threshold (PBVS's @validP)
+        self.corr_mirror = bool(corr_mirror)  # corr: test-time mirror augmentation of the estimate (PBVS's @mirror)
         if features == "corr":
             from lvs.corrnet import read_config
 
@@ -153,7 +154,7 @@ class IBVS:
 
                 self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:",
                                             threshold=self.corr_threshold)
-            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"])
+            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"], mirror=self.corr_mirror)
         else:
             cmap = obs["correspondence"]
         if self.features == "gt4":

@@ -23,7 +23,8 @@ Features are IBVS's (``eval.ibvs``): ``gtdense`` (every ``dense_stride``-th pixe
 ``corr:RUN`` (the learned estimator's map, read the same way) or keypoints (``sift``, ``orb``,
 ``akaze``). Method names: ``pbvs`` (= ``pbvs-gtdense``), ``pbvs-sift``, ``pbvs-corr:RUN``, with
 options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN``, on ``corr:RUN`` ``@validP`` (the
-estimator's co-visibility threshold, 0.5 by default), and ``@odo`` / ``@odoSIGMA``: steer by the
+estimator's co-visibility threshold, 0.5 by default) and ``@mirror`` (the estimator's map averaged
+with that of the mirrored pair, ``lvs.correspondence.mirror_average``), and ``@odo`` / ``@odoSIGMA``: steer by the
 fits of the whole episode fused with the robot's odometry (``eval.goalfilter``; SIGMA the fit's
 angular noise in degrees, 6 by default) instead of by the last fit alone.
 """
@@ -112,11 +113,12 @@ class PBVS(IBVS):
 
     def __init__(self, features: str = "gtdense", threshold_px: float = THRESHOLD_PX, k_beta: float = K_BETA,
                  max_turn: float = MAX_TURN, dense_stride: int = DENSE_STRIDE, iterations: int = ITERATIONS,
-                 seed: int = 0, corr_run: str | None = None, valid: float = 0.5, odo_sigma: float | None = None):
+                 seed: int = 0, corr_run: str | None = None, valid: float = 0.5, odo_sigma: float | None = None,
+                 mirror: bool = False):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
         super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run,
-                         corr_threshold=valid)
+                         corr_threshold=valid, corr_mirror=mirror)
         self.threshold_px, self.k_beta, self.iterations = threshold_px, k_beta, iterations
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0

@@ -230,3 +230,16 @@ def forward_backward(fwd: np.ndarray, bwd: np.ndarray, max_fb_px: float) -> np.n
     out[..., 1] = np.where(valid, fwd[..., 1], 0)
     out[..., 2] = valid
     return out
+
+
+def mirror_average(fwd: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
+    """Test-time mirror augmentation of a CONTRACTS §2 map: ``mirrored`` is the map of the two
+    images flipped left-right (as estimated, not yet flipped back). Flipped back (columns reversed,
+    ``du`` negated), it is averaged with ``fwd`` where both mark the pixel valid; elsewhere invalid."""
+    back = mirrored[:, ::-1].copy()
+    back[..., 0] *= -1
+    valid = (fwd[..., 2] > 0.5) & (back[..., 2] > 0.5)
+    out = np.zeros_like(fwd, dtype=np.float32)
+    out[..., :2] = np.where(valid[..., None], (fwd[..., :2] + back[..., :2]) / 2, 0)
+    out[..., 2] = valid
+    return out

@@ -274,32 +274,40 @@ class Estimator:
                             "rerun the `lvs pretrain --model corr` command that wrote it") from None
         self.net.to(device).eval()
         self.device, self.threshold = device, float(threshold)
-        self._goal_key, self._goal_feat = None, None
+        self._goal_cache: dict = {}  # the goal image's features (and its mirror's), until a new goal arrives
         self._torch = torch
 
-    def _goal(self, goal_rgb: np.ndarray):
+    def _goal(self, goal_rgb: np.ndarray, mirrored: bool = False):
         key = (goal_rgb.shape, hash(goal_rgb.tobytes()))
-        if key != self._goal_key:
-            g = self._torch.from_numpy(np.ascontiguousarray(goal_rgb))[None].to(self.device)
-            self._goal_feat = self.net.encode(self.net.normalise(g))
-            self._goal_key = key
-        return self._goal_feat
+        if self._goal_cache.get("key") != key:
+            self._goal_cache = {"key": key}
+        if mirrored not in self._goal_cache:
+            img = goal_rgb[:, ::-1] if mirrored else goal_rgb
+            g = self._torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
+            self._goal_cache[mirrored] = self.net.encode(self.net.normalise(g))
+        return self._goal_cache[mirrored]
 
-    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0) -> np.ndarray:
+    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0, mirror: bool = False) -> np.ndarray:
         """The (H, W, 3) float32 map current -> goal of one pair of uint8 RGB images; with ``fb`` > 0
         a match is kept only where the goal -> current estimate, read at its target, returns within
-        ``fb`` px (``lvs.correspondence.forward_backward``; one more match, no more backbone passes)."""
+        ``fb`` px (``lvs.correspondence.forward_backward``; one more match, no more backbone passes).
+        With ``mirror``, test-time mirror augmentation: the map is averaged with that of the pair
+        flipped left-right (``lvs.correspondence.mirror_average``; one more backbone pass)."""
         torch = self._torch
         with torch.inference_mode():
             g = self._goal(goal_rgb)
             c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
             fwd = to_map(self.net.match(c, g), rgb.shape[0], self.threshold)[0]
-            if fb <= 0:
-                return fwd
-            bwd = to_map(self.net.match(g, c), rgb.shape[0], self.threshold)[0]
-        from lvs.correspondence import forward_backward
+            if mirror:
+                cm = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1]))[None].to(self.device)))
+                mirrored = to_map(self.net.match(cm, self._goal(goal_rgb, mirrored=True)), rgb.shape[0], self.threshold)[0]
+            if fb > 0:
+                bwd = to_map(self.net.match(g, c), rgb.shape[0], self.threshold)[0]
+        from lvs.correspondence import forward_backward, mirror_average
 
-        return forward_backward(fwd, bwd, fb)
+        if mirror:
+            fwd = mirror_average(fwd, mirrored)
+        return forward_backward(fwd, bwd, fb) if fb > 0 else fwd
 
     def estimate_batch(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) maps of B pairs (no goal caching)."""

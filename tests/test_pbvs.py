@@ -119,3 +119,36 @@ def test_pbvs_valid_option_thresholds_the_estimators_matches():
         assert c._estimator.threshold == (0.9 if opt else 0.5)
     assert 0 < counts[1] < counts[0], counts
 
+
+
+def test_pbvs_mirror_option_averages_the_estimate_with_the_mirrored_pairs():
+    """``@mirror``: the estimator's map of a real rendered pair, averaged with that of the pair
+    flipped left-right, is valid only where both are; a map consistent with its mirror is unchanged."""
+    from eval.methods import make_pbvs
+    from lvs.correspondence import mirror_average
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.errors import UserError
+    from lvs.geometry import step_pose
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    scene = env.world_for("textured_0000").scene
+    start = scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    obs, _ = env.reset(options={"episode": Episode("textured_0000", start, step_pose(step_pose(start, 3), 3))})
+    env.close()
+    gt = obs["correspondence"]
+    flipped = gt[:, ::-1].copy()
+    flipped[..., 0] *= -1
+    assert np.array_equal(mirror_average(gt, flipped), gt)  # the GT map is its mirror's mirror
+    c = make_pbvs("pbvs-corr:models/corr-128@mirror")
+    assert c.corr_mirror and not make_pbvs("pbvs-corr:models/corr-128").corr_mirror
+    c.reset(env.episode)
+    n_mirror = len(c.matches(obs)[0])
+    est = c._estimator
+    plain, mirrored = est.estimate(obs["rgb"], obs["goal_rgb"]), est.estimate(obs["rgb"], obs["goal_rgb"], mirror=True)
+    assert set(est._goal_cache) == {"key", False, True}  # the goal and its mirror encoded once each
+    assert np.all(plain[..., 2][mirrored[..., 2] > 0.5] > 0.5) and 0 < mirrored[..., 2].sum() < plain[..., 2].sum()
+    assert not np.allclose(plain[..., :2], mirrored[..., :2])
+    assert n_mirror == len(np.nonzero(mirrored[::2, ::2, 2] > 0.5)[0])
+    with pytest.raises(UserError, match="needs pbvs-corr"):
+        make_pbvs("pbvs@mirror")

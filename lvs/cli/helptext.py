@@ -12,7 +12,7 @@ METHOD_HELP = (
     + "; pbvs (= pbvs-gtdense), pbvs-sift, pbvs-orb, pbvs-akaze, pbvs-corr:CORR_RUN: depth-free PBVS, the goal's bearing and "
     "heading from the planar essential matrix of the matches, steered by the oracle's unicycle law, with options @thrPX "
     "(the RANSAC's Sampson threshold, px at 128x128), @kbetaK, @turnDEG, @strideN (every N-th pixel of a dense map) and, on corr:CORR_RUN, @validP (keep the estimator's "
-    "matches with co-visibility above P; 0.5 by default), and @odo / @odoSIGMA (steer by all the episode's fits, fused with the "
+    "matches with co-visibility above P; 0.5 by default) and @mirror (average its map with that of the pair mirrored), and @odo / @odoSIGMA (steer by all the episode's fits, fused with the "
     "robot's odometry in a robust histogram filter of the goal pose; SIGMA the fit noise in degrees, 6 by default) "
     "(e.g. pbvs-corr:models/corr-128@thr2)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
