@@ -64,7 +64,7 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
-PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1), @mirror (corr:RUN only: test-time mirror augmentation of the estimate), @odo or @odoSIGMA (fuse the episode's fits with the odometry; SIGMA the fit noise in degrees, 6 by default)"
+PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @itersN (the RANSAC's 3-point samples, 256 by default), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1), @mirror (corr:RUN only: test-time mirror augmentation of the estimate), @odo or @odoSIGMA (fuse the episode's fits with the odometry; SIGMA the fit noise in degrees, 6 by default)"
 
 
 def make_pbvs(method: str, seed: int = 0):
@@ -81,22 +81,24 @@ def make_pbvs(method: str, seed: int = 0):
                         "and pbvs-corr:CORR_RUN")
     kw: dict = {}
     names = {"thr": ("threshold_px", float), "kbeta": ("k_beta", float), "turn": ("max_turn", lambda x: math.radians(float(x))),
-             "stride": ("dense_stride", int), "valid": ("valid", float), "odo": ("odo_sigma", float)}
+             "stride": ("dense_stride", int), "valid": ("valid", float), "odo": ("odo_sigma", float),
+             "iters": ("iterations", int)}
     for o in opts:
         if o == "mirror":
             kw["mirror"] = True
             continue
         if o == "odo":
             o = f"odo{SIGMA_DEG}"
-        m = re.fullmatch(r"(thr|kbeta|turn|stride|valid|odo)(-?\d+\.?\d*|-?\.\d+)", o)
+        m = re.fullmatch(r"(thr|kbeta|turn|stride|valid|odo|iters)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown PBVS option @{o} in {method!r}; use {PBVS_OPTIONS}")
         key, conv = names[m.group(1)]
         kw[key] = conv(m.group(2))
     if not (kw.get("threshold_px", 1) > 0 and 0 < kw.get("max_turn", 0.1) <= math.pi / 4 and kw.get("dense_stride", 1) >= 1
-            and 0 < kw.get("valid", 0.5) < 1 and kw.get("odo_sigma", 1) > 0):
+            and 0 < kw.get("valid", 0.5) < 1 and kw.get("odo_sigma", 1) > 0
+            and kw.get("iterations", 1) >= 1):
         raise UserError(f"PBVS option out of range in {method!r}: need @thr > 0, 0 < @turn <= 45, @stride >= 1, 0 < @valid < 1, "
-                        "@odo > 0")
+                        "@odo > 0, @iters >= 1")
     for opt, what in (("valid", "thresholds the estimator's co-visibility"), ("mirror", "mirrors the estimator's input")):
         if opt in kw and corr_run is None:
             raise UserError(f"@{opt} in {method!r} {what}; it needs pbvs-corr:CORR_RUN")

@@ -22,7 +22,7 @@ episode); where no model fits (fewer than 6 matches), it keeps its last heading 
 Features are IBVS's (``eval.ibvs``): ``gtdense`` (every ``dense_stride``-th pixel of the GT map),
 ``corr:RUN`` (the learned estimator's map, read the same way) or keypoints (``sift``, ``orb``,
 ``akaze``). Method names: ``pbvs`` (= ``pbvs-gtdense``), ``pbvs-sift``, ``pbvs-corr:RUN``, with
-options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN``, on ``corr:RUN`` ``@validP`` (the
+options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN``, ``@itersN`` (the RANSAC's samples), on ``corr:RUN`` ``@validP`` (the
 estimator's co-visibility threshold, 0.5 by default) and ``@mirror`` (the estimator's map averaged
 with that of the mirrored pair, ``lvs.correspondence.mirror_average``), and ``@odo`` / ``@odoSIGMA``: steer by the
 fits of the whole episode fused with the robot's odometry (``eval.goalfilter``; SIGMA the fit's

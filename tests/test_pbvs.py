@@ -78,12 +78,12 @@ def test_pbvs_method_strings_and_bad_ones():
     from eval.methods import make_controller, make_pbvs
     from lvs.errors import UserError
 
-    c = make_pbvs("pbvs@thr2@kbeta0@turn12@stride4")
-    assert (c.features, c.threshold_px, c.k_beta, c.dense_stride) == ("gtdense", 2.0, 0.0, 4)
-    assert c.max_turn == pytest.approx(math.radians(12)) and c.name == "pbvs@thr2@kbeta0@turn12@stride4"
+    c = make_pbvs("pbvs@thr2@kbeta0@turn12@stride4@iters1024")
+    assert (c.features, c.threshold_px, c.k_beta, c.dense_stride, c.iterations) == ("gtdense", 2.0, 0.0, 4, 1024)
+    assert c.max_turn == pytest.approx(math.radians(12)) and c.name == "pbvs@thr2@kbeta0@turn12@stride4@iters1024"
     assert make_controller("pbvs-sift", 128).features == "sift"
     for bad in ("pbvs-gt4", "pbvs@thr0", "pbvs@turn90", "pbvs@blur", "pbvs-corr:", "pbvs-nodepth", "pbvs@valid0.7",
-                "pbvs-corr:models/corr-128@valid1.5"):
+                "pbvs-corr:models/corr-128@valid1.5", "pbvs@iters0", "pbvs@odo0"):
         with pytest.raises(UserError):
             make_pbvs(bad)
     with pytest.raises(UserError, match="not a run directory"):

@@ -10,7 +10,7 @@ import typer
 
 def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
-    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune.")] = 1200,
+    demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune (700 keeps a cold demo near 15 min on a 2-core AVX2 CPU).")] = 700,
 ) -> None:
     """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
@@ -62,7 +62,7 @@ def demo(
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
                                        f"{ft_dir}/best", f"{ft_dir}@corr:{corr}",
-                                       f"pbvs-corr:{corr}-ft@kbeta-0.1"],  # depth-free PBVS on the estimate; estimator and K_beta chosen on val (README)
+                                       f"pbvs-corr:{corr}-ft@kbeta-0.1@thr0.5"],  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")

@@ -11,7 +11,7 @@ METHOD_HELP = (
     "(the gt4 grid's margin, px at 256x256), @gridN (an N x N gt4 grid; the authors' is 7), @minvM (stop when the step toward the virtual target is below M m; the authors' 0.02), @turnDEG (the largest turn per step; the authors' 45), @mediandepth / @pointdepth (the features' median depth for every feature - the default with noisydepth - or each feature its own) (e.g. ibvs-gt4-gtdepth@continuous)"
     + "; pbvs (= pbvs-gtdense), pbvs-sift, pbvs-orb, pbvs-akaze, pbvs-corr:CORR_RUN: depth-free PBVS, the goal's bearing and "
     "heading from the planar essential matrix of the matches, steered by the oracle's unicycle law, with options @thrPX "
-    "(the RANSAC's Sampson threshold, px at 128x128), @kbetaK, @turnDEG, @strideN (every N-th pixel of a dense map) and, on corr:CORR_RUN, @validP (keep the estimator's "
+    "(the RANSAC's Sampson threshold, px at 128x128), @kbetaK, @turnDEG, @strideN (every N-th pixel of a dense map), @itersN (the RANSAC's samples, 256 by default) and, on corr:CORR_RUN, @validP (keep the estimator's "
     "matches with co-visibility above P; 0.5 by default) and @mirror (average its map with that of the pair mirrored), and @odo / @odoSIGMA (steer by all the episode's fits, fused with the "
     "robot's odometry in a robust histogram filter of the goal pose; SIGMA the fit noise in degrees, 6 by default) "
     "(e.g. pbvs-corr:models/corr-128@thr2)"

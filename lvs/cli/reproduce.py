@@ -119,7 +119,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                    "--method", f"ibvs-corr:{corr}-gtdepth@gain0.3"]))  # gain chosen on val; (the policies on the GT map: table3)
         # depth-free PBVS on the estimate (K_beta chosen on val, README) and on the GT map
         steps.append(("eval-rgb-pbvs", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-pbvs", "--video", 2,
-                                        "--method", f"pbvs-corr:{corr}@kbeta-0.1", "--method", "pbvs"]))
+                                        "--method", f"pbvs-corr:{corr}@kbeta-0.1@thr0.5", "--method", "pbvs"]))
     # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
     if s.objects and s.corr_steps:  # DAgger for the images-only policy, first driven by the wider mixed-goal seed 0 on the estimate
