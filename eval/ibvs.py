@@ -130,9 +130,11 @@ class IBVS:
         self.K: Intrinsics | None = None
         self._matcher = KeypointMatcher(features) if features in KEYPOINTS else None
         self._values = np.zeros(len(HEADING_OFFSETS), dtype=np.float32)
+        self._cmap: np.ndarray | None = None  # corr: the estimator's last map (for explain() and the videos)
 
     def reset(self, episode) -> None:
         self.rng = np.random.default_rng([self.seed, zlib.crc32(episode.scene.encode())])  # hash() is salted per process
+        self._cmap = None
         self.reset_goal()
 
     def reset_goal(self) -> None:
@@ -141,7 +143,7 @@ class IBVS:
             self._matcher.reset_goal()
 
     def explain(self) -> Explanation:
-        return Explanation(self._values.copy())
+        return Explanation(self._values.copy(), self._cmap)
 
     # ------------------------------------------------------------------ features
     def matches(self, obs: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +156,7 @@ class IBVS:
 
                 self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:",
                                             threshold=self.corr_threshold)
-            cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"], mirror=self.corr_mirror)
+            cmap = self._cmap = self._estimator.estimate(obs["rgb"], obs["goal_rgb"], mirror=self.corr_mirror)
         else:
             cmap = obs["correspondence"]
         if self.features == "gt4":

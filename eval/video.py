@@ -82,7 +82,9 @@ class EpisodeRecorder:
         cap = f"{self.caption}  step {info['steps'] + 1}  d_polar {d:.2f}"
         if terminated or truncated:
             cap += "  SUCCESS" if next_info["success"] else ("  COLLISION" if next_info["collision"] else "  TIME OUT")
-        estimated = getattr(getattr(controller, "source", None), "estimate", "gt") != "gt"
+        # a policy reading an estimated map, or IBVS / PBVS on the estimator's features (corr:RUN)
+        estimated = (getattr(getattr(controller, "source", None), "estimate", "gt") != "gt"
+                     or (getattr(controller, "features", None) == "corr" and cmap is not None))
         self.frames.append(frame(obs, values, action, cap, cmap, estimated))
 
     def end_episode(self) -> None:

@@ -152,3 +152,32 @@ def test_pbvs_mirror_option_averages_the_estimate_with_the_mirrored_pairs():
     assert n_mirror == len(np.nonzero(mirrored[::2, ::2, 2] > 0.5)[0])
     with pytest.raises(UserError, match="needs pbvs-corr"):
         make_pbvs("pbvs@mirror")
+
+
+def test_pbvs_on_the_estimate_explains_and_films_the_estimated_map(tmp_path):
+    """A ``pbvs-corr:RUN`` video shows the map the estimator gave beside the GT map, not the GT map
+    as if the controller had seen it."""
+    from eval.methods import make_pbvs
+    from eval.video import EpisodeRecorder
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    scene = env.world_for("textured_0000").scene
+    start = scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    obs, info = env.reset(options={"episode": Episode("textured_0000", start, step_pose(step_pose(start, 3), 3))})
+    env.close()
+    c = make_pbvs("pbvs-corr:models/corr-128")
+    c.reset(env.episode)
+    a = c.act(obs, info)
+    est = c.explain().correspondence
+    assert est is not None and np.array_equal(est, c._estimator.estimate(obs["rgb"], obs["goal_rgb"]))
+    assert not np.array_equal(est, obs["correspondence"])
+    rec, plain = EpisodeRecorder(tmp_path / "a.mp4"), EpisodeRecorder(tmp_path / "b.mp4")
+    rec.on_step(obs, info, a, 0.0, False, False, info, c)
+    g = make_pbvs("pbvs")
+    g.reset(env.episode)
+    plain.on_step(obs, info, g.act(obs, info), 0.0, False, False, info, g)
+    assert g.explain().correspondence is None
+    assert rec.frames[0].shape[1] == plain.frames[0].shape[1] + 192  # one more map panel: the GT map beside
