@@ -58,6 +58,7 @@ class GoalFilter:
         self.log_pos = np.zeros(self.gx.shape)
         self.log_head = np.zeros(self.bins)
         self.updates = 0
+        self._cached_pose: tuple | None = None
 
     def move(self, forward: float, heading_offset: float) -> None:
         """The robot executed a step: rotate by ``heading_offset``, then ``forward`` m (as ``move_pose``)."""
@@ -70,8 +71,12 @@ class GoalFilter:
         return np.log(inlier + self.outlier / (2 * math.pi))
 
     def _bearings(self) -> np.ndarray:
-        x, y, th = self.pose
-        return np.arctan2(self.gy - y, self.gx - x) - th
+        """Each cell's bearing from the current pose (computed once per pose: update, then estimate)."""
+        if self._cached_pose != self.pose:
+            x, y, th = self.pose
+            self._cached = np.arctan2(self.gy - y, self.gx - x) - th
+            self._cached_pose = self.pose
+        return self._cached
 
     def update(self, alpha: float, psi: float) -> None:
         """One fit: the goal's bearing ``alpha`` and relative heading ``psi`` from the current pose."""

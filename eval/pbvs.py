@@ -37,7 +37,7 @@ import numpy as np
 
 from eval.goalfilter import GoalFilter
 from eval.ibvs import IBVS
-from lvs.controllers import STOP, Motion
+from lvs.controllers import STOP
 from lvs.camera import Intrinsics
 from lvs.geometry import HEADING_OFFSETS, K_BETA, STEP_FORWARD, unicycle_command
 
@@ -150,11 +150,8 @@ class PBVS(IBVS):
 
     def act(self, observation: dict, info: dict):
         a = super().act(observation, info)
-        if self.filter is not None:  # the odometry of the step about to be executed (as the env clips it)
-            if isinstance(a, Motion):
-                self.filter.move(min(max(a.forward, 0.0), STEP_FORWARD), min(max(a.heading_offset, -math.pi / 4), math.pi / 4))
-            elif a != STOP:
-                self.filter.move(STEP_FORWARD, HEADING_OFFSETS[int(a)])
+        if self.filter is not None and a != STOP:  # the odometry of the step about to be executed (PBVS acts by action index)
+            self.filter.move(STEP_FORWARD, HEADING_OFFSETS[int(a)])
         return a
 
 
