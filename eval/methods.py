@@ -64,7 +64,7 @@ def make_ibvs(method: str, seed: int = 0) -> IBVS:
     return ctrl
 
 
-PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @itersN (the RANSAC's 3-point samples, 256 by default), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1), @mirror (corr:RUN only: test-time mirror augmentation of the estimate), @odo or @odoSIGMA (fuse the episode's fits with the odometry; SIGMA the fit noise in degrees, 6 by default)"
+PBVS_OPTIONS = "@thrPX (Sampson threshold in px at 128x128), @kbetaK (the unicycle law's K_beta), @turnDEG (largest turn per step), @strideN (every N-th pixel of a dense map), @itersN (the RANSAC's 3-point samples, 256 by default), @validP (corr:RUN only: the estimator's co-visibility threshold, 0 < P < 1), @mirror (corr:RUN only: test-time mirror augmentation of the estimate), @odo or @odoSIGMA (fuse the episode's fits with the odometry; SIGMA the fit noise in degrees, 6 by default), @gtdepth (a diagnosis, not depth-free: a planar PnP on the features' GT depth instead of the essential matrix)"
 
 
 def make_pbvs(method: str, seed: int = 0):
@@ -86,6 +86,9 @@ def make_pbvs(method: str, seed: int = 0):
     for o in opts:
         if o == "mirror":
             kw["mirror"] = True
+            continue
+        if o == "gtdepth":
+            kw["pnp_depth"] = "gtdepth"
             continue
         if o == "odo":
             o = f"odo{SIGMA_DEG}"

@@ -26,7 +26,9 @@ options ``@thrPX``, ``@kbetaK``, ``@turnDEG``, ``@strideN``, ``@itersN`` (the RA
 estimator's co-visibility threshold, 0.5 by default) and ``@mirror`` (the estimator's map averaged
 with that of the mirrored pair, ``lvs.correspondence.mirror_average``), and ``@odo`` / ``@odoSIGMA``: steer by the
 fits of the whole episode fused with the robot's odometry (``eval.goalfilter``; SIGMA the fit's
-angular noise in degrees, 6 by default) instead of by the last fit alone.
+angular noise in degrees, 6 by default) instead of by the last fit alone. ``@gtdepth`` is a
+diagnosis, not depth-free: ``planar_pnp`` on the features' GT depth instead of the essential matrix
+(is the estimate's failure the ill-conditioned depth-free geometry, or the matches themselves?).
 """
 
 from __future__ import annotations
@@ -108,13 +110,64 @@ def planar_essential(cur: np.ndarray, goal: np.ndarray, K: Intrinsics, threshold
     return psi, math.atan2(-c[0], c[2]), int(inl.sum())
 
 
+def planar_pnp(cur: np.ndarray, goal: np.ndarray, Z: np.ndarray, K: Intrinsics, threshold_px: float = THRESHOLD_PX,
+               iterations: int = ITERATIONS, seed: int = 0) -> tuple[float, float, int] | None:
+    """``(psi, alpha, inliers)`` as ``planar_essential``, from matches whose current-frame depth ``Z``
+    is known: the goal camera's ``x2 = R(psi) x1 + t`` with ``t = (tx, 0, tz)``. Each match's
+    horizontal coordinate gives one linear equation in ``(cos psi, sin psi, tx, tz)``:
+    ``c (X - a2 Z) + s (Z + a2 X) + tx - a2 tz = 0``, so three matches are a sample (the null vector,
+    scaled to ``c^2 + s^2 = 1`` and signed so that the points lie in front of the goal camera);
+    ranked by the reprojection error in the goal image (both coordinates), refit on the inliers."""
+    n = len(cur)
+    if n < MIN_MATCHES:
+        return None
+    f = K.fx
+    a1, b1 = (cur[:, 0] - K.cx) / f, (cur[:, 1] - K.cy) / f
+    a2, b2 = (goal[:, 0] - K.cx) / f, (goal[:, 1] - K.cy) / f
+    X, Y = a1 * Z, b1 * Z
+    A = np.stack([X - a2 * Z, Z + a2 * X, np.ones(n), -a2], 1)
+
+    def solve(rows: np.ndarray) -> np.ndarray:  # (H, k, 4) -> (H, 4) null vectors, c^2 + s^2 = 1, in front
+        v = np.linalg.svd(rows, full_matrices=True)[2][:, -1, :]
+        v = v / np.maximum(np.linalg.norm(v[:, :2], axis=1, keepdims=True), 1e-12)
+        zf = -v[:, 1:2] * X + v[:, 0:1] * Z + v[:, 3:4]  # (H, N) depth in the goal camera
+        return v * np.where(np.median(zf, 1, keepdims=True) < 0, -1.0, 1.0)
+
+    def err2(v: np.ndarray, i=slice(None)) -> np.ndarray:  # (H, 4) -> (H, N) squared reprojection error, px^2
+        c, s, tx, tz = (v[:, k:k + 1] for k in range(4))
+        zf = -s * X[i] + c * Z[i] + tz
+        bad = zf <= 1e-3
+        zf = np.maximum(zf, 1e-3)
+        e = ((c * X[i] + s * Z[i] + tx) / zf - a2[i]) ** 2 + (Y[i] / zf - b2[i]) ** 2
+        return np.where(bad, 1e6, e * f * f)
+
+    rng = np.random.default_rng(seed)
+    samples = rng.integers(0, n, (iterations, 3))
+    while (dup := (samples[:, 0] == samples[:, 1]) | (samples[:, 0] == samples[:, 2]) | (samples[:, 1] == samples[:, 2])).any():
+        samples[dup] = rng.integers(0, n, (int(dup.sum()), 3))
+    V = solve(A[samples])
+    ranked = slice(None) if n <= SCORED else rng.choice(n, SCORED, replace=False)
+    best = V[int(np.argmin(np.minimum(err2(V, ranked), threshold_px ** 2).sum(1)))]
+    inl = err2(best[None])[0] < threshold_px ** 2
+    for _ in range(3):
+        if inl.sum() < 4:
+            break
+        best = solve(A[inl][None])[0]
+        inl = err2(best[None])[0] < threshold_px ** 2
+    c, s, tx, tz = best
+    psi = math.atan2(s, c)
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    ctr = -R.T @ np.array([tx, 0.0, tz])
+    return psi, math.atan2(-ctr[0], ctr[2]), int(inl.sum())
+
+
 class PBVS(IBVS):
     """Depth-free PBVS on IBVS's feature sources (see the module docstring)."""
 
     def __init__(self, features: str = "gtdense", threshold_px: float = THRESHOLD_PX, k_beta: float = K_BETA,
                  max_turn: float = MAX_TURN, dense_stride: int = DENSE_STRIDE, iterations: int = ITERATIONS,
                  seed: int = 0, corr_run: str | None = None, valid: float = 0.5, odo_sigma: float | None = None,
-                 mirror: bool = False):
+                 mirror: bool = False, pnp_depth: str | None = None):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
         super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run,
@@ -123,6 +176,7 @@ class PBVS(IBVS):
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0
         self.last_fit: tuple[float, float, int] | None = None
+        self.pnp_depth = pnp_depth  # @gtdepth: a planar PnP on the features' depth instead of the essential matrix
         self.filter = GoalFilter(odo_sigma) if odo_sigma is not None else None  # @odo: fuse the fits over the episode
 
     def reset(self, episode) -> None:
@@ -134,7 +188,12 @@ class PBVS(IBVS):
     def command(self, obs: dict) -> tuple[float, float]:
         cur, goal = self.matches(obs)
         n = obs["rgb"].shape[0]
-        self.last_fit = planar_essential(cur, goal, self.K, self.threshold_px * n / 128, self.iterations, self.seed)
+        if self.pnp_depth is not None:
+            self.depth = self.pnp_depth
+            self.last_fit = planar_pnp(cur, goal, self._depths(obs, cur), self.K, self.threshold_px * n / 128,
+                                       self.iterations, self.seed)
+        else:
+            self.last_fit = planar_essential(cur, goal, self.K, self.threshold_px * n / 128, self.iterations, self.seed)
         if self.filter is not None and self.last_fit is not None:
             self.filter.update(self.last_fit[1], self.last_fit[0])
         est = self.filter.estimate() if self.filter is not None else None

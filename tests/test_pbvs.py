@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from eval.pbvs import PBVS, planar_essential
+from eval.pbvs import PBVS, planar_essential, planar_pnp
 from lvs.camera import project, renderer_intrinsics, world_to_camera
 from lvs.geometry import polar_errors, wrap
 
@@ -47,6 +47,28 @@ def test_planar_essential_recovers_yaw_and_bearing(goal):
     assert inliers < len(cur) - bad.sum() // 2  # most random matches are rejected (some fall near their epipolar line)
 
 
+@pytest.mark.parametrize("goal", [(1.0, 0.3, 0.4), (0.8, -0.6, -0.7), (2.5, 0.2, 0.0), (0.6, 0.0, 0.3)])
+def test_planar_pnp_recovers_yaw_and_bearing_from_depth(goal):
+    K = renderer_intrinsics(128)
+    pose = (0.0, 0.0, 0.0)
+    pts = _scene_points(pose)
+    a, b = world_to_camera(pts, pose), world_to_camera(pts, goal)
+    keep = (a[:, 2] > 0.2) & (b[:, 2] > 0.2)
+    cur, tgt, Z = project(a[keep], K), project(b[keep], K), a[keep, 2]
+    _, alpha, _ = polar_errors(pose, goal)
+    psi, bearing, inliers = planar_pnp(cur, tgt, Z, K)
+    assert psi == pytest.approx(wrap(goal[2]), abs=1e-3) and bearing == pytest.approx(alpha, abs=1e-3)
+    assert inliers == len(cur)
+    rng = np.random.default_rng(1)  # a third of the matches random: RANSAC keeps the model and rejects them
+    bad = rng.random(len(cur)) < 1 / 3
+    noisy = tgt.copy()
+    noisy[bad] = rng.uniform(0, 128, (bad.sum(), 2))
+    psi, bearing, inliers = planar_pnp(cur, noisy, Z, K)
+    assert abs(wrap(psi - goal[2])) < math.radians(1) and abs(wrap(bearing - alpha)) < math.radians(2)
+    assert inliers <= len(cur) - bad.sum() + 3
+    assert planar_pnp(cur[:5], tgt[:5], Z[:5], K) is None
+
+
 def test_planar_essential_is_deterministic_and_refuses_too_few_matches():
     K = renderer_intrinsics(128)
     cur, tgt = _matches((0.0, 0.0, 0.0), (1.0, 0.2, 0.3), K)
@@ -82,6 +104,7 @@ def test_pbvs_method_strings_and_bad_ones():
     assert (c.features, c.threshold_px, c.k_beta, c.dense_stride, c.iterations) == ("gtdense", 2.0, 0.0, 4, 1024)
     assert c.max_turn == pytest.approx(math.radians(12)) and c.name == "pbvs@thr2@kbeta0@turn12@stride4@iters1024"
     assert make_controller("pbvs-sift", 128).features == "sift"
+    assert make_pbvs("pbvs@gtdepth").pnp_depth == "gtdepth" and make_pbvs("pbvs").pnp_depth is None
     for bad in ("pbvs-gt4", "pbvs@thr0", "pbvs@turn90", "pbvs@blur", "pbvs-corr:", "pbvs-nodepth", "pbvs@valid0.7",
                 "pbvs-corr:models/corr-128@valid1.5", "pbvs@iters0", "pbvs@odo0"):
         with pytest.raises(UserError):
