@@ -18,7 +18,7 @@ PBVS does, one 0.1 m step per action.
     $PY $S train $P/r2.pt 1200 --init $P/r1.pt --data $P/pairs-train.npz,$P/dag1.npz,$P/dag2.npz --val $P/pairs-val.npz
     $PY $S eval $P/r2.pt out/reproduce/datasets/val200-128 200   # closed-loop success on a dataset's episodes
 
-``train`` keeps the last weights (a DAgger round is judged in closed loop, on val episodes).
+``train`` takes ``--seed N`` (0 by default) and keeps the last weights (a DAgger round is judged in closed loop, on val episodes).
 One-off research code, not part of the CLI: if it holds up, it becomes a model kind of its own.
 """
 
@@ -125,7 +125,7 @@ def cmd_train(out: str, steps: str, *opts: str):
     Y = torch.cat([target(d["pose"]) for d in data])
     va = np.load(o["--val"])
     Xva, pva = torch.from_numpy(va["x"].astype(np.float32)), va["pose"]
-    torch.manual_seed(0)
+    torch.manual_seed(int(o.get("--seed", 0)))  # --seed N: another training seed (0 gave the README's figures)
     net = PoseNet()
     if "--init" in o:
         net.load_state_dict(torch.load(o["--init"]))
