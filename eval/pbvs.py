@@ -60,6 +60,32 @@ def _unit_pairs(V: np.ndarray) -> np.ndarray:
     return np.concatenate([V[:, :2] / np.maximum(a, 1e-12), V[:, 2:] / np.maximum(b, 1e-12)], 1)
 
 
+def _normalised(px: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions ``(N, 2)`` -> normalised image coordinates ``(a, b)``."""
+    return (px[:, 0] - K.cx) / K.fx, (px[:, 1] - K.cy) / K.fx
+
+
+def _msac(n: int, fit, cost, threshold_px: float, iterations: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The robust fit shared by both solvers: ``iterations`` samples of 3 distinct matches, each
+    model ``fit(idx)`` (``(H, k)`` match indices -> ``(H, 4)`` models) ranked by its truncated cost
+    (``cost(V, i)``: squared px errors ``(H, N)`` of matches ``i``) on ``SCORED`` random matches
+    (MSAC), then up to 3 refits on all the inliers. Returns the model and the inlier mask."""
+    rng = np.random.default_rng(seed)
+    samples = rng.integers(0, n, (iterations, 3))
+    while (dup := (samples[:, 0] == samples[:, 1]) | (samples[:, 0] == samples[:, 2]) | (samples[:, 1] == samples[:, 2])).any():
+        samples[dup] = rng.integers(0, n, (int(dup.sum()), 3))  # 3 distinct matches per sample
+    V = fit(samples)
+    ranked = slice(None) if n <= SCORED else rng.choice(n, SCORED, replace=False)  # hypotheses are ranked on a subset
+    best = V[int(np.argmin(np.minimum(cost(V, ranked), threshold_px ** 2).sum(1)))]
+    inl = cost(best[None])[0] < threshold_px ** 2
+    for _ in range(3):  # least squares on the inliers
+        if inl.sum() < 4:
+            break
+        best = fit(np.nonzero(inl)[0][None])[0]
+        inl = cost(best[None])[0] < threshold_px ** 2
+    return best, inl
+
+
 def planar_essential(cur: np.ndarray, goal: np.ndarray, K: Intrinsics, threshold_px: float = THRESHOLD_PX,
                      iterations: int = ITERATIONS, seed: int = 0) -> tuple[float, float, int] | None:
     """``(psi, alpha, inliers)`` of matches ``cur -> goal`` (pixel positions ``(N, 2)``): the goal
@@ -69,8 +95,7 @@ def planar_essential(cur: np.ndarray, goal: np.ndarray, K: Intrinsics, threshold
     if n < MIN_MATCHES:
         return None
     f = K.fx
-    a1, b1 = (cur[:, 0] - K.cx) / f, (cur[:, 1] - K.cy) / f
-    a2, b2 = (goal[:, 0] - K.cx) / f, (goal[:, 1] - K.cy) / f
+    (a1, b1), (a2, b2) = _normalised(cur, K), _normalised(goal, K)
     M = np.stack([b1, -b1 * a2, b2 * a1, -b2], 1)
 
     def sampson(V: np.ndarray, i=slice(None)) -> np.ndarray:  # (H, 4) -> (H, N) squared Sampson error of matches i, px^2
@@ -78,19 +103,8 @@ def planar_essential(cur: np.ndarray, goal: np.ndarray, K: Intrinsics, threshold
         grad = (cp * b1[i]) ** 2 + (cg * a1[i] - sg) ** 2 + (cg * b2[i]) ** 2 + (sp - cp * a2[i]) ** 2
         return (V @ M[i].T) ** 2 / np.maximum(grad, 1e-12) * f * f
 
-    rng = np.random.default_rng(seed)
-    samples = rng.integers(0, n, (iterations, 3))
-    while (dup := (samples[:, 0] == samples[:, 1]) | (samples[:, 0] == samples[:, 2]) | (samples[:, 1] == samples[:, 2])).any():
-        samples[dup] = rng.integers(0, n, (int(dup.sum()), 3))  # 3 distinct matches per sample
-    V = _unit_pairs(np.linalg.svd(M[samples], full_matrices=True)[2][:, -1, :])
-    ranked = slice(None) if n <= SCORED else rng.choice(n, SCORED, replace=False)  # hypotheses are ranked on a subset
-    best = V[int(np.argmin(np.minimum(sampson(V, ranked), threshold_px ** 2).sum(1)))]
-    inl = sampson(best[None])[0] < threshold_px ** 2
-    for _ in range(3):  # least squares on the inliers
-        if inl.sum() < 4:
-            break
-        best = _unit_pairs(np.linalg.svd(M[inl], full_matrices=False)[2][-1:])[0]
-        inl = sampson(best[None])[0] < threshold_px ** 2
+    best, inl = _msac(n, lambda idx: _unit_pairs(np.linalg.svd(M[idx], full_matrices=True)[2][:, -1, :]), sampson,
+                      threshold_px, iterations, seed)
     sp, cp, cg, sg = best
     phi, gam = math.atan2(sp, cp), math.atan2(sg, cg)
     psi = math.atan2(math.sin(phi - gam), math.cos(phi - gam))
@@ -122,13 +136,12 @@ def planar_pnp(cur: np.ndarray, goal: np.ndarray, Z: np.ndarray, K: Intrinsics, 
     if n < MIN_MATCHES:
         return None
     f = K.fx
-    a1, b1 = (cur[:, 0] - K.cx) / f, (cur[:, 1] - K.cy) / f
-    a2, b2 = (goal[:, 0] - K.cx) / f, (goal[:, 1] - K.cy) / f
+    (a1, b1), (a2, b2) = _normalised(cur, K), _normalised(goal, K)
     X, Y = a1 * Z, b1 * Z
     A = np.stack([X - a2 * Z, Z + a2 * X, np.ones(n), -a2], 1)
 
-    def solve(rows: np.ndarray) -> np.ndarray:  # (H, k, 4) -> (H, 4) null vectors, c^2 + s^2 = 1, in front
-        v = np.linalg.svd(rows, full_matrices=True)[2][:, -1, :]
+    def solve(idx: np.ndarray) -> np.ndarray:  # (H, k) match indices -> (H, 4) null vectors, c^2 + s^2 = 1, in front
+        v = np.linalg.svd(A[idx], full_matrices=True)[2][:, -1, :]
         v = v / np.maximum(np.linalg.norm(v[:, :2], axis=1, keepdims=True), 1e-12)
         zf = -v[:, 1:2] * X + v[:, 0:1] * Z + v[:, 3:4]  # (H, N) depth in the goal camera
         return v * np.where(np.median(zf, 1, keepdims=True) < 0, -1.0, 1.0)
@@ -141,19 +154,7 @@ def planar_pnp(cur: np.ndarray, goal: np.ndarray, Z: np.ndarray, K: Intrinsics, 
         e = ((c * X[i] + s * Z[i] + tx) / zf - a2[i]) ** 2 + (Y[i] / zf - b2[i]) ** 2
         return np.where(bad, 1e6, e * f * f)
 
-    rng = np.random.default_rng(seed)
-    samples = rng.integers(0, n, (iterations, 3))
-    while (dup := (samples[:, 0] == samples[:, 1]) | (samples[:, 0] == samples[:, 2]) | (samples[:, 1] == samples[:, 2])).any():
-        samples[dup] = rng.integers(0, n, (int(dup.sum()), 3))
-    V = solve(A[samples])
-    ranked = slice(None) if n <= SCORED else rng.choice(n, SCORED, replace=False)
-    best = V[int(np.argmin(np.minimum(err2(V, ranked), threshold_px ** 2).sum(1)))]
-    inl = err2(best[None])[0] < threshold_px ** 2
-    for _ in range(3):
-        if inl.sum() < 4:
-            break
-        best = solve(A[inl][None])[0]
-        inl = err2(best[None])[0] < threshold_px ** 2
+    best, inl = _msac(n, solve, err2, threshold_px, iterations, seed)
     c, s, tx, tz = best
     psi = math.atan2(s, c)
     R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
