@@ -171,8 +171,8 @@ class PBVS(IBVS):
                  mirror: bool = False, pnp_depth: str | None = None):
         if features not in FEATURES + ("corr",):
             raise ValueError(f"unknown PBVS features {features!r}; use one of {', '.join(FEATURES)} or corr")
-        super().__init__(features, "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn, corr_run=corr_run,
-                         corr_threshold=valid, corr_mirror=mirror)
+        super().__init__(features, pnp_depth or "nodepth", seed=seed, dense_stride=dense_stride, max_turn=max_turn,
+                         corr_run=corr_run, corr_threshold=valid, corr_mirror=mirror)
         self.threshold_px, self.k_beta, self.iterations = threshold_px, k_beta, iterations
         self.name = "pbvs-" + (features if features != "corr" else f"corr:{corr_run}")
         self._turn = 0.0
@@ -190,7 +190,6 @@ class PBVS(IBVS):
         cur, goal = self.matches(obs)
         n = obs["rgb"].shape[0]
         if self.pnp_depth is not None:
-            self.depth = self.pnp_depth
             self.last_fit = planar_pnp(cur, goal, self._depths(obs, cur), self.K, self.threshold_px * n / 128,
                                        self.iterations, self.seed)
         else:

@@ -77,7 +77,8 @@ def test_planar_essential_is_deterministic_and_refuses_too_few_matches():
     assert planar_essential(cur[:5], tgt[:5], K) is None
 
 
-def test_pbvs_on_the_gt_map_reaches_the_goal_in_the_env():
+@pytest.mark.parametrize("depth", [None, "gtdepth"])
+def test_pbvs_on_the_gt_map_reaches_the_goal_in_the_env(depth):
     from lvs.env import ServoNavEnv
     from lvs.episodes import Episode
     from lvs.geometry import step_pose
@@ -90,7 +91,7 @@ def test_pbvs_on_the_gt_map_reaches_the_goal_in_the_env():
     goal = start
     for a in [3, 4, 4, 3, 3, 2, 3, 3, 3, 3, 4]:  # a curve to the left, about 1.1 m
         goal = step_pose(goal, a)
-    ctrl = PBVS("gtdense")
+    ctrl = PBVS("gtdense", pnp_depth=depth)  # the depth-free essential fit, or the PnP on GT depth (@gtdepth)
     rec = run_episode(env, ctrl, Episode("textured_0000", start, goal))
     env.close()
     assert ctrl.last_fit is not None and rec.success, rec
