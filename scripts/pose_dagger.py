@@ -9,7 +9,7 @@ du, alpha and psi negated). The controller steers by the oracle's unicycle law o
 PBVS does, one 0.1 m step per action.
 
     PY=.venv/bin/python S=scripts/pose_dagger.py P=out/pose
-    $PY $S pairs train 12000 100 $P/pairs-train.npz      # first-frame pairs of the train split (3.5 min)
+    $PY $S pairs train 12000 100 $P/pairs-train.npz      # first-frame pairs of the train split (13 min)
     $PY $S pairs val 1000 200 $P/pairs-val.npz          # ... of the val split, to choose on
     $PY $S train $P/r0.pt 3000 --data $P/pairs-train.npz --val $P/pairs-val.npz                # 12.5 min
     $PY $S dagger $P/r0.pt 250 7 $P/dag1.npz             # roll out on train-split episodes (5 min)
@@ -107,14 +107,14 @@ def cmd_pairs(split: str, n: str, seed: str, out: str):
     from lvs.corrnet import Estimator
     from lvs.env import ServoNavEnv
 
+    torch.set_num_threads(1)  # one pair at a time: a second thread does not pay
     env, rng = ServoNavEnv(scenes=split, resolution=128), np.random.default_rng(int(seed))
     est, maps, poses = Estimator(CORR, 128), [], []
     for _ in tqdm(range(int(n)), desc=f"pairs {split}"):
-        env.sample_episode(rng)
-        (_, start, srgb, _), (_, goal, grgb, _) = env._start_view, env._goal_view
-        env._start_view = env._goal_view = None
-        maps.append(pooled(est.estimate(srgb, grgb)[None])[0].half().numpy())
-        poses.append(rel_pose(start, goal))
+        ep = env.sample_episode(rng)
+        obs, _ = env.reset(options={"episode": ep})  # reuses the sampler's two renders
+        maps.append(pooled(est.estimate(obs["rgb"], obs["goal_rgb"])[None])[0].half().numpy())
+        poses.append(rel_pose(ep.start_pose, ep.goal_pose))
     np.savez(out, x=np.stack(maps), pose=np.array(poses, np.float32))
 
 
