@@ -110,6 +110,31 @@ def make_pbvs(method: str, seed: int = 0):
     return ctrl
 
 
+POSE_OPTIONS = "@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default)"
+
+
+def make_pose(method: str, resolution: int):
+    """``RUN[@kbetaK][@turnDEG]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
+    from train.pose import PoseController
+
+    path, *opts = method.split("@")
+    kw: dict = {}
+    for o in opts:
+        m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
+        if m is None:
+            raise UserError(f"unknown pose-regressor option @{o} in {method!r}; use {POSE_OPTIONS}")
+        kw["k_beta" if m.group(1) == "kbeta" else "max_turn"] = float(m.group(2)) if m.group(1) == "kbeta" else math.radians(float(m.group(2)))
+    if not 0 < kw.get("max_turn", 0.1) <= math.pi / 4:
+        raise UserError(f"@turn out of range in {method!r}: need 0 < @turn <= 45")
+    ctrl = PoseController.from_run(Path(path), **kw)
+    if ctrl.resolution != resolution:
+        raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
+                        f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
+    ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
+    return ctrl
+
+
 def detector_of(method: str) -> tuple[str, tuple[float, float]]:
     """``METHOD@boxS@partP`` -> (METHOD, (S, P)): on object goals, the crop comes from an imperfect
     detector: shifted and rescaled with sigma S of its size (``lvs.objects.jitter_box``), and with
@@ -140,6 +165,10 @@ def make_controller(method: str, resolution: int, seed: int = 0):
     path, *opts = method.split("@")
     if not Path(path).exists():
         raise UserError(f"unknown method {method!r}: not oracle, an IBVS or PBVS variant, or an existing run directory (see lvs eval --help)")
+    from train.pose import is_pose_run
+
+    if is_pose_run(Path(path)):
+        return make_pose(method, resolution)
     from lvs.sources import CorrespondenceSource
     from train.policy import PolicyController
 

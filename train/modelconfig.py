@@ -20,7 +20,7 @@ ONLINE_MODELS = ("lvs", "siamese", "inverse-dynamics")
 @dataclass
 class ModelConfig:
     name: str = "lvs"
-    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese, locomotion; or corr (the correspondence estimator)."""
+    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese, locomotion; or corr (the correspondence estimator), pose (a pose regressor on an estimator's maps, for --corr)."""
     resolution: int = 128
     """Input image size in pixels (64, 128 or 256); set from the training dataset."""
     use_valid_mask: bool = True
@@ -36,7 +36,7 @@ class ModelConfig:
     head_dropout: float = 0.0
     """Dropout on that hidden layer (needs --head-hidden)."""
     corr: str | None = None
-    """lvs: a correspondence estimator run (`lvs pretrain --model corr`) whose maps the policy reads in training and at test time, RGB only; default: the GT map."""
+    """lvs: a correspondence estimator run (`lvs pretrain --model corr`) whose maps the policy reads in training and at test time, RGB only; default: the GT map. pose: the estimator whose maps the regressor reads (required)."""
     num_actions: int = NUM_ACTIONS
     """Outputs of the action module."""
 

@@ -24,7 +24,9 @@ from train.configs import PretrainConfig as P
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
 from train.jointtrain import JointConfig as J
+from train.posetrain import PoseTrainConfig as PT
 from lvs.corrnet import CorrConfig as CM
+from train.pose import PoseConfig as PM
 from lvs.cli.helptext import BACKEND_HELP, BENCH_HELP, RAY_ADDRESS_HELP
 from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
@@ -128,12 +130,12 @@ def datagen(
 
 @app.command()
 def pretrain(
-    dataset: Annotated[Path, typer.Option(help=doc(P, "dataset"))],
+    dataset: Annotated[Optional[Path], typer.Option(help=doc(P, "dataset") + " Not with --model pose, which samples fresh train-split pairs.")] = None,
     model: Annotated[str, typer.Option(help=doc(M, "name"))] = M.name,
     out: Annotated[Optional[Path], typer.Option(help="Run folder (rerun the same command to resume). Default: runs/pretrain-{model}.")] = None,
-    steps: Annotated[Optional[int], typer.Option(help=doc(P, "steps") + f" Default {P.steps}; corr {C.steps}; --tune-corr {J.steps}.")] = None,
-    batch_size: Annotated[Optional[int], typer.Option(help=doc(P, "batch_size") + f" Default {P.batch_size}; corr {C.batch_size}; --tune-corr {J.batch_size}.")] = None,
-    lr: Annotated[Optional[float], typer.Option(help=doc(P, "lr") + f" Default {P.lr:g}; corr {C.lr:g} (AdamW); --tune-corr {J.lr:g} (the policy's).")] = None,
+    steps: Annotated[Optional[int], typer.Option(help=doc(P, "steps") + f" Default {P.steps}; corr {C.steps}; pose {PT.steps} (round 0); --tune-corr {J.steps}.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help=doc(P, "batch_size") + f" Default {P.batch_size}; corr {C.batch_size}; pose {PT.batch_size}; --tune-corr {J.batch_size}.")] = None,
+    lr: Annotated[Optional[float], typer.Option(help=doc(P, "lr") + f" Default {P.lr:g}; corr {C.lr:g} (AdamW); pose {PT.lr:g} (round 0, one-cycle); --tune-corr {J.lr:g} (the policy's).")] = None,
     lr_schedule: Annotated[str, typer.Option(help=doc(P, "lr_schedule"))] = P.lr_schedule,
     val: Annotated[Optional[Path], typer.Option(help=doc(P, "val"))] = None,
     device: Annotated[str, typer.Option(help=doc(P, "device"))] = P.device,
@@ -157,9 +159,33 @@ def pretrain(
     tune_corr: Annotated[bool, typer.Option("--tune-corr", help="Train the --init policy and its estimator together, end to end: the oracle's cross-entropy flows through the map into the estimator, beside the estimator's own loss (train/jointtrain.py). Writes a policy run whose corr/ is the tuned estimator.")] = False,
     corr_lr: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_lr"))] = J.corr_lr,
     corr_weight: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_weight"))] = J.corr_weight,
+    pairs: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "pairs"))] = PT.pairs,
+    pairs_seed: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "pairs_seed"))] = PT.pairs_seed,
+    val_pairs: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "val_pairs"))] = PT.val_pairs,
+    rounds: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "rounds"))] = PT.rounds,
+    round_steps: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "round_steps"))] = PT.round_steps,
+    round_lr: Annotated[float, typer.Option(help="--model pose: " + doc(PT, "round_lr"))] = PT.round_lr,
+    dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
+    pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
 ) -> None:
-    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out). Rerun the same command to resume after an interruption."""
+    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
+    if model == "pose":
+        if corr is None:
+            raise UserError("--model pose reads a correspondence estimator's maps; give --corr CORR_RUN (an `lvs pretrain --model corr` run)")
+        if dataset is not None or val is not None:
+            raise UserError("--model pose samples fresh train-split pairs and monitors on val-split pairs; drop --dataset and --val "
+                            "(choose its rounds with `lvs eval --method RUN/rounds/rK` on a val dataset)")
+        from train.posetrain import run as run_pose
+
+        typer.echo(str(run_pose(PT(corr=corr, out=out or PT.out, model=PM(width=pose_width), pairs=pairs, pairs_seed=pairs_seed,
+                                   val_pairs=val_pairs, steps=pick(steps, PT.steps), rounds=rounds, round_steps=round_steps,
+                                   dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
+                                   round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
+                                   checkpoint_every=pick(checkpoint_every, PT.checkpoint_every)))))
+        return
+    if dataset is None:
+        raise UserError(f"--model {model} trains on a dataset; give --dataset DIR (an `lvs datagen --split train` output)")
     if tune_corr:
         if init is None:
             raise UserError("--tune-corr needs --init: an `lvs pretrain --model lvs --corr CORR_RUN` run to tune with its estimator")

@@ -17,7 +17,8 @@ METHOD_HELP = (
     "instead of the essential matrix) (e.g. pbvs-corr:models/corr-128@thr2)"
     + "; or an lvs pretrain run directory RUN, optionally followed by correspondence options "
     "@smoothK, @sigmaPX, @coverageP, @dis, @sift, @corr:CORR_RUN (the learned estimator: RGB only), @validP (with @corr: pixels valid above co-visibility probability P, 0.5 by default), @fbPX (with @corr: keep a match only where the goal-to-current estimate returns within PX pixels), @hold (a map with no valid pixel, the target out of view, is replaced by the episode's last map that had one), @track (with the target out of view, turn toward where it was last seen, less the turns taken since), @align (object goals: where the matches show the target at the crop's size but off its place, rotate in place to put it there, a continuous motion as IBVS's), @mirror (test-time mirror augmentation), @unloop (where a view repeats one seen earlier in the episode, the best action not yet taken there) and @epsP (a random action with probability P, seeded by the episode) "
-    "(e.g. runs/pretrain-lvs@smooth5@sigma8). Any method may end in @boxS: on object-goal episodes its crop comes "
+    "(e.g. runs/pretrain-lvs@smooth5@sigma8); or an `lvs pretrain --model pose` run (or its RUN/rounds/rK): the learned pose "
+    "regressor on its estimator's map, RGB only, steered by the unicycle law, with @kbetaK and @turnDEG (e.g. runs/pose@kbeta-0.1). Any method may end in @boxS: on object-goal episodes its crop comes "
     "from a noisy detector (the box shifted and rescaled with sigma S of its size; e.g. ibvs@box0.1), and in @partP: "
     "a partial detection, the share P of the crop cut off one side (e.g. RUN@part0.25)."
 )

@@ -1,0 +1,139 @@
+"""The learned pose regressor (``lvs pretrain --model pose``): real renders, the committed estimator
+``models/corr-128-ft``, real training at small sizes, and the eval method ``RUN``."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lvs.errors import UserError
+
+CORR = "models/corr-128-ft"
+SMALL = ("--model", "pose", "--corr", CORR, "--pairs", 24, "--val-pairs", 8, "--steps", 6, "--round-steps", 4, "--dagger-episodes", 1,
+         "--batch-size", 8, "--eval-every", 3, "--checkpoint-every", 2, "--pose-width", 8)
+
+
+def cli(*args):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def pose_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pose") / "pose"
+    r = cli("pretrain", "--out", out, "--rounds", 0, *SMALL)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_targets_follow_the_geometry_and_the_mirror_flips_them_consistently():
+    import torch
+
+    from lvs.geometry import polar_errors, wrap
+    from train.pose import angles, mirrored, pooled, pose_targets, targets
+
+    pose, goal = (1.0, 2.0, 0.3), (2.0, 2.5, -0.4)
+    a, p, r = pose_targets(pose, goal)
+    assert math.isclose(a, wrap(math.atan2(0.5, 1.0) - 0.3)) and math.isclose(p, -0.7) and math.isclose(r, math.hypot(1, 0.5))
+    assert math.isclose(a, polar_errors(pose, goal)[1])
+    m = np.random.default_rng(0).normal(size=(2, 128, 128, 3)).astype(np.float32)
+    flipped = m[:, :, ::-1].copy()
+    flipped[..., 0] *= -1  # a mirrored pair's map: u flipped, du negated
+    y = targets(np.array([[a, p, r], [-0.2, 1.0, 0.5]]))
+    xm, ym = mirrored(pooled(m), y)
+    assert torch.allclose(xm, pooled(flipped), atol=1e-5)
+    am, pm = angles(ym)
+    assert np.allclose(am, [-a, 0.2], atol=1e-5) and np.allclose(pm, [-p, -1.0], atol=1e-5) and torch.equal(ym[:, 4], y[:, 4])
+
+
+def test_pairs_are_deterministic_and_resume_exactly_whatever_the_chunks(tmp_path, monkeypatch):
+    from train import posedata
+
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "a"))
+    a = np.load(posedata.first_frames("train", 7, 3, CORR, 128, chunk=3))
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "b"))
+    path = posedata.first_frames("train", 7, 3, CORR, 128, chunk=2)
+    b = np.load(path)
+    # an interrupted run: only its first chunk was saved; the rerun resumes from the sampler's saved state
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "c"))
+    parts = (tmp_path / "c" / path.relative_to(tmp_path / "b")).with_suffix(".parts")
+    parts.mkdir(parents=True)
+    first = a["x"][:2], a["pose"][:2]
+    import json as js
+
+    rng = np.random.default_rng(3)
+    from lvs.env import ServoNavEnv
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    eps = [env.sample_episode(rng) for _ in range(2)]
+    env.close()
+    np.savez(parts / "chunk-0000.npz", x=first[0], pose=first[1], rng=np.array(js.dumps(rng.bit_generator.state)))
+    c = np.load(posedata.first_frames("train", 7, 3, CORR, 128, chunk=2))
+    for other in (b, c):
+        assert np.array_equal(a["x"], other["x"]) and np.array_equal(a["pose"], other["pose"])
+    from train.pose import pose_targets
+
+    assert np.allclose(a["pose"][:2], [pose_targets(e.start_pose, e.goal_pose) for e in eps], atol=1e-6)
+    assert a["x"].shape == (7, 3, 32, 32) and a["x"].dtype == np.float16 and not parts.exists()
+
+
+def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
+    from safetensors.torch import load_file
+
+    cfg = json.loads((pose_run / "config.json").read_text())
+    assert cfg["kind"] == "lvs-pose" and cfg["model"]["corr"] == CORR and cfg["round"] == 0
+    r = cli("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(x) for x in (pose_run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows if "loss" in x] == [6, 10] and any("dagger_states" in x for x in rows)
+    assert any("val_alpha_median_deg" in x for x in rows) and (pose_run / "dagger" / "d1.npz").exists()
+    w1 = load_file(str(pose_run / "rounds" / "r1" / "model.safetensors"))
+    assert json.loads((pose_run / "config.json").read_text())["round"] == 1
+    # killed after round 1's step 2: its final checkpoint and folder never written; the rerun gives the same weights
+    import shutil
+
+    shutil.rmtree(pose_run / "rounds" / "r1")
+    shutil.rmtree(pose_run / "checkpoints" / "r1-0000004")
+    r = cli("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
+    assert r.returncode == 0, r.stderr
+    w2 = load_file(str(pose_run / "rounds" / "r1" / "model.safetensors"))
+    assert all(np.array_equal(w1[k].numpy(), w2[k].numpy()) for k in w1)
+    steps = [json.loads(x)["step"] for x in (pose_run / "metrics.jsonl").read_text().splitlines() if "loss" in json.loads(x)]
+    assert steps == [6, 10]  # each step logged once
+
+
+def test_the_regressor_servos_in_lvs_eval(pose_run, tmp_path):
+    from datagen.generate import DatagenConfig, run
+
+    test = run(DatagenConfig(out=tmp_path / "test", split="test", episodes=2, seed=1, resolution=128, shard_size=2))
+    r = cli("eval", "--dataset", test, "--out", tmp_path / "ev", "--method", pose_run, "--method", f"{pose_run}@kbeta-0.1@turn30")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert list(res["methods"]) == [str(pose_run), f"{pose_run}@kbeta-0.1@turn30"]
+    assert all(m["episodes"] == 2 for m in res["methods"].values())
+
+
+def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
+    from eval.methods import make_controller
+
+    for args, msg in ((("--model", "pose"), "give --corr"), (("--model", "pose", "--corr", CORR, "--dataset", "x"), "drop --dataset"),
+                      (("--model", "pose", "--corr", pose_run), "not a correspondence estimator"),
+                      (("--model", "pose", "--corr", CORR, "--rounds", -1), "--rounds"),
+                      (("--model", "lvs",), "give --dataset")):
+        r = cli("pretrain", *args, "--out", tmp_path / "bad")
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+    assert not (tmp_path / "bad").exists()
+    for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45")):
+        with pytest.raises(UserError, match=msg):
+            make_controller(method, 128)
+    with pytest.raises(UserError, match="reads 128x128"):
+        make_controller(str(pose_run), 64)
+    import shutil
+
+    bad = tmp_path / "corrupt"
+    shutil.copytree(pose_run / "rounds" / "r0", bad)
+    (bad / "model.safetensors").write_bytes(b"not weights")
+    with pytest.raises(UserError, match="corrupt"):
+        make_controller(str(bad), 128)

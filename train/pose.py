@@ -1,0 +1,206 @@
+"""The learned pose regressor (``lvs pretrain --model pose``) and its controller: PBVS steered by a
+network's reading of the estimator's map instead of a geometric fit, RGB only.
+
+The learned estimator's map current -> goal (``lvs.corrnet``), average-pooled to 32 x 32 cells
+(du and dv over 32 px at 128x128, the co-visible share) with two coordinate channels, goes through
+a small CNN that regresses the goal's pose in the robot's frame (CONTRACTS §1): its bearing
+``alpha`` and relative heading ``psi`` as sin / cos, and ``log rho``. Those are the unicycle law's
+inputs (``lvs.geometry.unicycle_command``, the oracle's K_alpha 1, K_beta -0.3): the controller
+turns toward that pose and moves one 0.1 m step, as ``eval.pbvs`` does with its essential-matrix
+fit; ``rho`` is not needed to steer (it is learned as an auxiliary target). Where the fit reads
+only the matches, the regressor also learns what the map's shape says about pose, from exact
+simulator labels (``train.posetrain``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lvs.controllers import Explanation
+from lvs.errors import UserError
+from lvs.geometry import HEADING_OFFSETS, K_BETA, MAX_TURN, nearest_action, polar_errors, unicycle_command, wrap
+
+POSE_KIND = "lvs-pose"
+#: the pooled map's side: the regressor reads 32 x 32 cells at every resolution
+CELLS = 32
+
+
+@dataclass
+class PoseConfig:
+    corr: str = ""
+    """The correspondence estimator run (`lvs pretrain --model corr`) whose maps the regressor reads, in training and at test time."""
+    resolution: int = 128
+    """Image size in pixels: the estimator's."""
+    width: int = 64
+    """Channels of the regressor's first convolutions (twice that in the deeper ones)."""
+
+    def __post_init__(self):
+        if self.resolution % CELLS:
+            raise UserError(f"the pose regressor pools the map to {CELLS}x{CELLS}; resolution {self.resolution} is not a multiple")
+        if self.width < 8 or self.width % 8:
+            raise UserError(f"--pose-width must be a positive multiple of 8 (GroupNorm of 8 groups), got {self.width}")
+
+    def to_dict(self) -> dict:
+        return {"kind": "pose-model", **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PoseConfig":
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+def pose_targets(pose, goal) -> tuple[float, float, float]:
+    """``(alpha, psi, rho)``: the goal's bearing and heading relative to the robot, and its distance
+    (``lvs.geometry.polar_errors``; alpha is 0 within 5 cm)."""
+    rho, alpha, _ = polar_errors(pose, goal)
+    return alpha, wrap(goal[2] - pose[2]), rho
+
+
+def pooled(maps: np.ndarray):
+    """``(N, R, R, 3)`` correspondence maps -> ``(N, 3, 32, 32)`` float tensor: du and dv over the
+    cell size in px at 128 (so 1 = a quarter of the image), and the co-visible share."""
+    import torch
+    import torch.nn.functional as Fn
+
+    x = torch.from_numpy(np.ascontiguousarray(maps, np.float32)).permute(0, 3, 1, 2)
+    r = x.shape[-1]
+    x = Fn.avg_pool2d(x, r // CELLS)
+    x[:, :2] /= r / 4
+    return x
+
+
+def targets(poses: np.ndarray):
+    """``(N, 3)`` rows ``(alpha, psi, rho)`` -> ``(N, 5)``: sin / cos of alpha and psi, log rho."""
+    import torch
+
+    a, p, r = np.asarray(poses, np.float64).T
+    t = np.stack([np.sin(a), np.cos(a), np.sin(p), np.cos(p), np.log(np.maximum(r, 0.05))], 1)
+    return torch.from_numpy(t.astype(np.float32))
+
+
+def angles(out) -> tuple[np.ndarray, np.ndarray]:
+    """The regressor's ``(N, 5)`` outputs -> ``(alpha, psi)`` in radians."""
+    import torch
+
+    return torch.atan2(out[:, 0], out[:, 1]).cpu().numpy(), torch.atan2(out[:, 2], out[:, 3]).cpu().numpy()
+
+
+def mirrored(x, y):
+    """A left-right mirror of pooled maps and their targets: u flipped, du, alpha and psi negated."""
+    x, y = x.flip(-1).clone(), y.clone()
+    x[:, 0], y[:, 0], y[:, 2] = -x[:, 0], -y[:, 0], -y[:, 2]
+    return x, y
+
+
+def build(cfg: PoseConfig):
+    import torch
+    from torch import nn
+
+    class PoseNet(nn.Module):
+        def __init__(self, cfg: PoseConfig):
+            super().__init__()
+            self.cfg = cfg
+            w = cfg.width
+            yy, xx = torch.meshgrid(torch.linspace(-1, 1, CELLS), torch.linspace(-1, 1, CELLS), indexing="ij")
+            self.register_buffer("coord", torch.stack([xx, yy])[None], persistent=False)
+
+            def blk(i, o, stride):
+                return nn.Sequential(nn.Conv2d(i, o, 3, stride, 1), nn.GroupNorm(8, o), nn.ReLU())
+
+            self.features = nn.Sequential(blk(5, w, 2), blk(w, w, 1), blk(w, 2 * w, 2), blk(2 * w, 2 * w, 1), blk(2 * w, 2 * w, 2))
+            self.head = nn.Sequential(nn.Flatten(), nn.Linear(2 * w * (CELLS // 8) ** 2, 256), nn.ReLU(), nn.Dropout(0.2),
+                                      nn.Linear(256, 5))
+
+        def forward(self, x):
+            return self.head(self.features(torch.cat([x, self.coord.expand(len(x), -1, -1, -1)], 1)))
+
+    return PoseNet(cfg)
+
+
+def save_pose(net, run_dir: Path, extra: dict | None = None) -> None:
+    """``model.safetensors`` + ``config.json`` of a pose regressor, each atomically."""
+    from train.rundir import write_json_atomic, write_tensors
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_tensors(net.state_dict(), run_dir / "model.safetensors")
+    write_json_atomic(run_dir / "config.json", {**(extra or {}), "kind": POSE_KIND, "model": net.cfg.to_dict()})
+
+
+def is_pose_run(run: Path) -> bool:
+    try:
+        return json.loads((Path(run) / "config.json").read_text()).get("kind") == POSE_KIND
+    except (OSError, ValueError):
+        return False
+
+
+def load_pose(run: Path, device: str = "cpu"):
+    """The regressor of a pose run folder (or one of its ``rounds/rK``), in eval mode."""
+    from train.rundir import read_run_config, read_tensors
+
+    cfg = read_run_config(Path(run), "pose run")
+    if cfg.get("kind") != POSE_KIND or "model" not in cfg:
+        raise UserError(f"{run} is a {cfg.get('kind', 'unknown')!r} run, not a pose regressor; train one with "
+                        "`lvs pretrain --model pose --corr CORR_RUN --out RUN`")
+    net = build(PoseConfig.from_dict(cfg["model"]))
+    try:
+        net.load_state_dict(read_tensors(Path(run) / "model.safetensors", device))
+    except RuntimeError:
+        raise UserError(f"{Path(run) / 'model.safetensors'} does not fit the pose regressor of its config.json; "
+                        "rerun the `lvs pretrain --model pose` command that wrote it") from None
+    return net.to(device).eval()
+
+
+class PoseController:
+    """The regressor's pose -> the unicycle law's heading change -> the nearest of the 7 actions
+    (PBVS's execution; it never stops: success ends the episode). ``explain()`` gives the actions'
+    closeness to that heading change and the estimator's map it read."""
+
+    def __init__(self, net, estimator=None, k_beta: float = K_BETA, max_turn: float = MAX_TURN, name: str = "pose"):
+        from lvs.corrnet import Estimator
+
+        self.net, self.cfg = net, net.cfg
+        self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")
+        self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
+        self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
+        self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
+        self._cmap = None
+
+    @classmethod
+    def from_run(cls, run: Path, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
+        run = Path(run)
+        net = load_pose(run, device)
+        return cls(net, k_beta=k_beta, max_turn=max_turn, name=run.name if run.parent.name != "rounds" else f"{run.parent.parent.name}-{run.name}")
+
+    @property
+    def resolution(self) -> int:
+        return self.cfg.resolution
+
+    def reset(self, episode) -> None:
+        self.last_pose = None
+
+    def read(self, cmap: np.ndarray) -> tuple[float, float]:
+        """``(alpha, psi)`` the regressor reads from one map."""
+        import torch
+
+        with torch.no_grad():
+            a, p = angles(self.net(pooled(cmap[None])))
+        return float(a[0]), float(p[0])
+
+    def act(self, observation: dict, info: dict) -> int:
+        if observation["rgb"].shape[0] != self.resolution:
+            raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
+                            "evaluate on a dataset of its resolution")
+        self._cmap = self.estimator.estimate(observation["rgb"], observation["goal_rgb"])
+        alpha, psi = self.last_pose = self.read(self._cmap)
+        turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_beta=self.k_beta,
+                                max_turn=self.max_turn)[1]
+        self._values = -np.abs(np.asarray(HEADING_OFFSETS) - turn).astype(np.float32)
+        return nearest_action(turn)
+
+    def explain(self) -> Explanation:
+        return Explanation(self._values.copy(), self._cmap)
