@@ -137,3 +137,22 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
     (bad / "model.safetensors").write_bytes(b"not weights")
     with pytest.raises(UserError, match="corrupt"):
         make_controller(str(bad), 128)
+
+
+def test_a_shipped_pose_run_finds_its_estimator_beside_it(pose_run, tmp_path):
+    import shutil
+
+    from eval.methods import make_controller
+
+    models = tmp_path / "models"
+    shutil.copytree(CORR, models / "corr")
+    shutil.copytree(pose_run / "rounds" / "r0", models / "pose")
+    cfg = json.loads((models / "pose" / "config.json").read_text())
+    cfg["model"]["corr"] = "../corr"  # relative to the run folder, as models/pose-128 ships it
+    (models / "pose" / "config.json").write_text(json.dumps(cfg))
+    ctrl = make_controller(str(models / "pose"), 128)
+    assert ctrl.estimator.run == models / "pose" / ".." / "corr"
+    cfg["model"]["corr"] = "../missing"
+    (models / "pose" / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(UserError, match="estimator of pose run"):
+        make_controller(str(models / "pose"), 128)

@@ -204,8 +204,9 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     """The correspondence estimator (``lvs.corrnet``, default size; timing does not depend on the
     weights, so a freshly initialised one is saved and loaded): training ms per step at its batch;
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
-    image's features are kept for the episode) and at batch 128; the lvs policy's ms at batch 1;
-    estimator + policy per servo step; and the finetune collector's env steps/s (2 workers) with
+    image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
+    regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
+    (the whole ``PoseController.act``), per servo step; and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -267,6 +268,13 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             out["policy_ms_batch1"] = round(median_ms(lambda: policy(x), 50), 2)
         out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 50), 2)
         out["servo_hz"] = round(1000.0 / out["servo_step_ms_estimator_plus_policy"], 1)
+        from train.pose import PoseConfig, PoseController, build as build_pose, pooled
+
+        pose = PoseController(build_pose(PoseConfig(resolution=resolution)).eval(), estimator=est)  # the whole controller step
+        with torch.inference_mode():
+            out["pose_regressor_ms_batch1"] = round(median_ms(lambda: pose.net(pooled(np.zeros((1, resolution, resolution, 3), np.float32))), 50), 2)
+        out["servo_step_ms_estimator_plus_pose"] = round(
+            median_ms(lambda: pose.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         torch.set_num_threads(threads)
         out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures

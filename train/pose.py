@@ -164,7 +164,7 @@ class PoseController:
         from lvs.corrnet import Estimator
 
         self.net, self.cfg = net, net.cfg
-        self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")
+        self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")  # corr as recorded
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
         self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
@@ -172,9 +172,17 @@ class PoseController:
 
     @classmethod
     def from_run(cls, run: Path, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
+        """The regressor of a run folder with its estimator: ``corr`` as recorded, relative to the
+        working directory or else to the run folder (a shipped ``models/`` pair)."""
+        from lvs.corrnet import Estimator
+
         run = Path(run)
         net = load_pose(run, device)
-        return cls(net, k_beta=k_beta, max_turn=max_turn, name=run.name if run.parent.name != "rounds" else f"{run.parent.parent.name}-{run.name}")
+        corr = Path(net.cfg.corr)
+        if not corr.is_absolute() and not corr.exists() and (run / corr).exists():
+            corr = run / corr
+        est = Estimator(corr, net.cfg.resolution, device, what=f"the estimator of pose run {run}")
+        return cls(net, est, k_beta=k_beta, max_turn=max_turn, name=run.name if run.parent.name != "rounds" else f"{run.parent.parent.name}-{run.name}")
 
     @property
     def resolution(self) -> int:

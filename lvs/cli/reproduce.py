@@ -55,6 +55,7 @@ class Scale:
     eval_every: int = 1000
     corr_steps: int = 4000  # the correspondence estimator (images only: 0 skips that part)
     objects: bool = True  # object-crop goals: mixed-goal datasets, the mixed-goal policy, its evaluation
+    pose_extra: tuple = ()  # further arguments of every pose-regressor run (tiny runs); with corr_steps only
 
 
 SCALES = {
@@ -66,7 +67,9 @@ SCALES = {
     # about 5 minutes: the machinery end to end (the slow test runs it)
     "smoke": Scale(train=6, val=3, test=3, resolution=64, pretrain_steps=3, baseline_steps=2, finetune_steps=20,
                    seeds=(0, 1), baselines=("siamese",), rewards=(), noise=False, eval_every=10, corr_steps=3,
-                   extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile")),
+                   extra=("--learning-starts", "128", "--buffer-size", "1000", "--workers", "0", "--no-compile"),
+                   pose_extra=("--pairs", "16", "--val-pairs", "8", "--steps", "3", "--rounds", "1", "--round-steps", "2",
+                               "--dagger-episodes", "1", "--batch-size", "8")),
 }
 
 
@@ -120,6 +123,11 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
         # depth-free PBVS on the estimate (K_beta chosen on val, README) and on the GT map
         steps.append(("eval-rgb-pbvs", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-pbvs", "--video", 2,
                                         "--method", f"pbvs-corr:{corr}@kbeta-0.1@thr0.5", "--method", "pbvs"]))
+        # the pose regressor on the estimate: round 0 and 2 DAgger rounds (the rounds chosen on val200, README), 3 seeds
+        pose = [r / f"pose-s{k}" for k in s.seeds]
+        for k in s.seeds:
+            steps.append((f"pretrain-pose-s{k}", ["pretrain", "--model", "pose", "--corr", corr, "--out", pose[k], "--seed", k, *s.pose_extra]))
+        steps.append(("eval-rgb-pose", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-pose", "--video", 2, *method_args(pose)]))
     # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
     if s.objects and s.corr_steps:  # DAgger for the images-only policy, first driven by the wider mixed-goal seed 0 on the estimate
@@ -141,7 +149,7 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
     runs = [pre(b, k) for b in ("lvs", *s.baselines) for k in s.seeds] + [ft(t, k) for t in ("lvs", *(f"{a}-{b}" for a, b in s.rewards))
                                                                           for k in s.seeds] + rgb
     evals = [ev / n for n in ("table1", "table2", "table3", *(("noise",) if s.noise else ()), *(f"curves-s{k}" for k in s.seeds),
-                              *(("rgb", "rgb-pbvs") if s.corr_steps else ()))]
+                              *(("rgb", "rgb-pbvs", "rgb-pose") if s.corr_steps else ()))]
     if s.objects:
         evals += [ev / "objects-view", ev / "objects-ch-view", *((ev / "rgb-ch", ev / "rgb-dagger", ev / "rgb-tune") if s.corr_steps else ())]
     steps.append(("report", ["report", "page", *evals, *runs, *objects, "--out", out / "report", "--overwrite"]))
