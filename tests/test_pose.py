@@ -70,6 +70,8 @@ def test_pairs_are_deterministic_and_resume_exactly_whatever_the_chunks(tmp_path
     eps = [env.sample_episode(rng) for _ in range(2)]
     env.close()
     np.savez(parts / "chunk-0000.npz", x=first[0], pose=first[1], rng=np.array(js.dumps(rng.bit_generator.state)))
+    (parts / "chunk-0001.npz.tmp99.npz").write_bytes(b"half")  # a write killed midway (old and new temporary names)
+    (parts / ".tmp99-chunk-0001.npz").write_bytes(b"half")
     c = np.load(posedata.first_frames("train", 7, 3, CORR, 128, chunk=2))
     for other in (b, c):
         assert np.array_equal(a["x"], other["x"]) and np.array_equal(a["pose"], other["pose"])
@@ -77,6 +79,20 @@ def test_pairs_are_deterministic_and_resume_exactly_whatever_the_chunks(tmp_path
 
     assert np.allclose(a["pose"][:2], [pose_targets(e.start_pose, e.goal_pose) for e in eps], atol=1e-6)
     assert a["x"].shape == (7, 3, 32, 32) and a["x"].dtype == np.float16 and not parts.exists()
+
+
+def test_seeds_started_together_build_the_pairs_once(tmp_path):
+    import os
+
+    code = ("import sys; from train.posedata import first_frames; "
+            f"print(first_frames('train', 4, 9, {CORR!r}, 128, chunk=2))")
+    env = {**os.environ, "LVS_CACHE": str(tmp_path)}
+    procs = [subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate() for p in procs]
+    assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
+    assert outs[0][0] == outs[1][0] and np.load(outs[0][0].strip())["x"].shape == (4, 3, 32, 32)
+    assert sum("pose pairs" in e for _, e in outs) == 1  # one built them, the other waited for its file
 
 
 def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
@@ -98,6 +114,7 @@ def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
     shutil.rmtree(pose_run / "checkpoints" / "r1-0000004")
     r = cli("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
     assert r.returncode == 0, r.stderr
+    assert "2/4" in r.stderr.split("pose round 1")[1][:80]  # it resumed from step 2, not from the start
     w2 = load_file(str(pose_run / "rounds" / "r1" / "model.safetensors"))
     assert all(np.array_equal(w1[k].numpy(), w2[k].numpy()) for k in w1)
     steps = [json.loads(x)["step"] for x in (pose_run / "metrics.jsonl").read_text().splitlines() if "loss" in json.loads(x)]
@@ -121,6 +138,7 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
     for args, msg in ((("--model", "pose"), "give --corr"), (("--model", "pose", "--corr", CORR, "--dataset", "x"), "drop --dataset"),
                       (("--model", "pose", "--corr", pose_run), "not a correspondence estimator"),
                       (("--model", "pose", "--corr", CORR, "--rounds", -1), "--rounds"),
+                      (("--model", "pose", "--corr", CORR, "--no-augment", "--smooth", 3), "drop --augment, --smooth"),
                       (("--model", "lvs",), "give --dataset")):
         r = cli("pretrain", *args, "--out", tmp_path / "bad")
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)

@@ -18,9 +18,11 @@ poses evenly; a rollout's later frames mostly face the goal.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -29,6 +31,7 @@ import numpy as np
 from lvs.cache import cache_dir
 
 CHUNK = 500
+CHUNKS = "chunk-[0-9][0-9][0-9][0-9].npz"
 PAIRS_VERSION = 1
 
 
@@ -41,14 +44,26 @@ def estimator_key(corr: Path) -> str:
 
 
 def _save_npz(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    tmp = path.with_name(f".tmp{os.getpid()}-{path.name}")  # not a chunk-*.npz: a killed write is never read as a chunk
     np.savez(tmp, **arrays)
     os.replace(tmp, path)
 
 
 def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None = None, chunk: int = CHUNK) -> Path:
     """``$LVS_CACHE/pose-pairs/<split>-<n>-s<seed>-<estimator>.npz`` with ``x`` (N, 3, 32, 32)
-    float16 and ``pose`` (N, 3) float32; built (resumably) when missing."""
+    float16 and ``pose`` (N, 3) float32; built (resumably, under a lock) when missing."""
+    path = cache_dir() / "pose-pairs" / f"{split}-{n}-s{seed}-{estimator_key(corr)}.npz"  # the chunk size does not change the pairs
+    if path.exists():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:  # several seeds started together: one builds, the others wait
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            _build(path, split, n, seed, corr, resolution, desc, chunk)
+    return path
+
+
+def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None, chunk: int) -> None:
     import torch
     from tqdm import tqdm
 
@@ -57,12 +72,9 @@ def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, des
     from lvs.proc import use_servo_threads
     from train.pose import pooled, pose_targets
 
-    path = cache_dir() / "pose-pairs" / f"{split}-{n}-s{seed}-{estimator_key(corr)}.npz"  # the chunk size does not change the pairs
-    if path.exists():
-        return path
     parts = path.with_suffix(".parts")
     parts.mkdir(parents=True, exist_ok=True)
-    done = sorted(parts.glob("chunk-*.npz"))
+    done = sorted(parts.glob(CHUNKS))
     rng = np.random.default_rng(seed)
     if done:
         rng.bit_generator.state = json.loads(np.load(done[-1])["rng"].item())  # where the last saved chunk left the sampler
@@ -86,12 +98,9 @@ def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, des
         bar.close()
         env.close()
         torch.set_num_threads(threads)
-    chunks = [np.load(p) for p in sorted(parts.glob("chunk-*.npz"))]
+    chunks = [np.load(p) for p in sorted(parts.glob(CHUNKS))]
     _save_npz(path, x=np.concatenate([c["x"] for c in chunks]), pose=np.concatenate([c["pose"] for c in chunks]))
-    for p in parts.glob("*"):
-        p.unlink()
-    parts.rmdir()
-    return path
+    shutil.rmtree(parts)
 
 
 def visited_states(controller, split: str, episodes: int, seed: int | list[int], out: Path, desc: str = "dagger") -> dict:

@@ -7,20 +7,23 @@ maps, trained on exact simulator labels, then on the states it drives into (DAgg
 2. DAgger rounds 1..``rounds``: drive the last round's controller on ``dagger_episodes`` fresh
    train-split episodes, label every state it visited, and train ``round_steps`` more steps from the
    last weights on all the data so far (peak ``round_lr``). The closed-loop error is far larger than
-   the first-frame error, which is why this helps: on ``val200-128`` one round took the servo from
-   its round-0 level to 64.0%, two to 66.0%, three to 65.0% (README; ``rounds`` 2 was chosen there).
+   the first-frame error, which is why this helps: in the probe of session 26 that this module grew
+   from, on ``val200-128``, one round took the servo to 64.0%, two to 66.0%, three to 65.0%
+   (README; ``rounds`` 2 was chosen there).
 
 Monitor: every ``eval_every`` steps, the bearing and heading error on ``val_pairs`` first frames of
 the val split (median, share above 30 deg); nothing is chosen on it, each round keeps its last
 weights. The closed-loop choice (how many rounds, which seed) is ``lvs eval`` on a val dataset of
 ``RUN/rounds/rK``. Run folder: ``config.json``, ``model.safetensors`` (the last finished round),
-``rounds/rK/`` (each round's regressor, an ``lvs eval --method``), ``dagger/dK.npz``,
+``rounds/rK/`` (each round's regressor, an ``lvs eval --method``; the top level is written only
+when the last round is finished), ``dagger/dK.npz``,
 ``metrics.jsonl``, ``tb/``, and ``checkpoints/rK-NNNNNNN/``: rerun the command to resume, or with
 a larger ``--rounds`` to extend the run.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from dataclasses import asdict, dataclass, field
@@ -85,8 +88,11 @@ class PoseTrainConfig:
         self.model = PoseConfig.from_dict({**asdict(self.model), "resolution": res, "corr": str(self.corr)})
 
     def identity(self) -> dict:
+        from train.posedata import estimator_key
+
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
         d["model"]["corr"] = d["corr"]
+        d["estimator"] = estimator_key(self.corr)  # the estimator's weights: retrained in place, it is another run
         for k in ("out", "rounds", "device", "eval_every", "checkpoint_every"):
             d.pop(k)
         return d
@@ -141,7 +147,7 @@ def train_round(cfg: PoseTrainConfig, k: int, net, data: list[Path], val, log, o
     steps, peak = (cfg.steps, cfg.lr) if k == 0 else (cfg.round_steps, cfg.round_lr)
     X, Y = _load(data)
     opt = torch.optim.AdamW(net.parameters(), lr=peak, weight_decay=1e-2)
-    checkpoints = Checkpoints(cfg.out, f"r{k}")
+    checkpoints = Checkpoints(cfg.out, f"r{k}", top_level=False)  # the top level is the last finished round
     ck = checkpoints.latest()
     step = int(checkpoints.load(ck, opt, {"model": net})["step"]) if ck is not None else 0
     bar = tqdm(total=steps, initial=step, desc=f"pose round {k}", unit="step", file=sys.stderr, dynamic_ncols=True)
@@ -190,7 +196,8 @@ def run(cfg: PoseTrainConfig) -> Path:
     run_dir = cfg.out
     full_cfg = {"kind": POSE_KIND, "identity": cfg.identity(), "rounds": cfg.rounds, "dataset_split": "train",
                 "val_split": "val" if cfg.val_pairs else None, "argv": sys.argv}
-    write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict()})
+    finished = {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items() if k == "round"} if resuming else {}
+    write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict(), **finished})  # round: of the top-level weights
     res = cfg.model.resolution
     data = [first_frames("train", cfg.pairs, cfg.pairs_seed, cfg.corr, res, "pose pairs (train, round 0)")]
     val = None
@@ -202,9 +209,11 @@ def run(cfg: PoseTrainConfig) -> Path:
         return 0 if k == 0 else cfg.steps + (k - 1) * cfg.round_steps
 
     done = [k for k in range(cfg.rounds + 1) if is_pose_run(run_dir / "rounds" / f"r{k}")]
-    first = next((k for k in range(cfg.rounds + 1) if k not in done), cfg.rounds + 1)  # the first unfinished round
-    ck = Checkpoints(run_dir, f"r{first}").latest()
-    at = offset(first) + (int(ck.name.rsplit("-", 1)[1]) if ck is not None else 0)  # metrics rows after it are dropped
+    first = next((k for k in range(cfg.rounds + 1) if k not in done), None)  # the first unfinished round
+    ck = Checkpoints(run_dir, f"r{first}").latest() if first is not None else None
+    # metrics rows after the point it resumes from are dropped (none when every round asked for is done: a
+    # smaller --rounds keeps the rows of the later rounds on disk)
+    at = (offset(first) + (int(ck.name.rsplit("-", 1)[1]) if ck is not None else 0)) if first is not None else 2**62
     log = MetricsLog(run_dir, "step", at if resuming else None)
     torch.manual_seed(cfg.seed)
     net = build(cfg.model).to(cfg.device)

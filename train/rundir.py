@@ -115,8 +115,8 @@ class Checkpoints:
     """``checkpoints/{prefix}-NNNNNNN/`` of a run: the policy (``model.safetensors`` + ``config.json``,
     loadable as any policy), further tensor files by name, the optimizer and ``state.json``."""
 
-    def __init__(self, run: Path, prefix: str, keep: int = 2):
-        self.run, self.prefix, self.keep = Path(run), prefix, keep
+    def __init__(self, run: Path, prefix: str, keep: int = 2, top_level: bool = True):
+        self.run, self.prefix, self.keep, self.top_level = Path(run), prefix, keep, top_level
         self.dir = self.run / "checkpoints"
 
     def latest(self) -> Path | None:
@@ -125,7 +125,8 @@ class Checkpoints:
 
     def save(self, step: int, model, optimizer, state: dict, config: dict, tensors: dict | None = None) -> Path:
         """Write the checkpoint of ``step`` under a temporary name, rename it, then refresh the run's
-        top-level ``model.safetensors`` and ``config.json``; keep the newest ``keep``."""
+        top-level ``model.safetensors`` and ``config.json`` (unless ``top_level`` is False: a run whose
+        top level holds only finished work); keep the newest ``keep``."""
         from train.models import save_model
 
         final = self.dir / f"{self.prefix}-{step:07d}"
@@ -138,7 +139,8 @@ class Checkpoints:
         write_json_atomic(tmp / "state.json", state)
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        save_model(model, self.run, config)
+        if self.top_level:
+            save_model(model, self.run, config)
         for old in sorted(self.dir.glob(f"{self.prefix}-*[0-9]"))[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
         return final

@@ -19,14 +19,7 @@ except ImportError:  # pragma: no cover
 
 from lvs.errors import Diverged, UserError
 from train.configs import FinetuneConfig as FT
-from train.configs import ModelConfig as M
-from train.configs import PretrainConfig as P
 from train.configs import doc
-from train.corrtrain import CorrTrainConfig as C
-from train.jointtrain import JointConfig as J
-from train.posetrain import PoseTrainConfig as PT
-from lvs.corrnet import CorrConfig as CM
-from train.pose import PoseConfig as PM
 from lvs.cli.helptext import BACKEND_HELP, BENCH_HELP, RAY_ADDRESS_HELP
 from lvs.cli.helptext import METHOD_HELP as _METHOD_HELP
 
@@ -128,98 +121,9 @@ def datagen(
     typer.echo(str(path))
 
 
-@app.command()
-def pretrain(
-    dataset: Annotated[Optional[Path], typer.Option(help=doc(P, "dataset") + " Not with --model pose, which samples fresh train-split pairs.")] = None,
-    model: Annotated[str, typer.Option(help=doc(M, "name"))] = M.name,
-    out: Annotated[Optional[Path], typer.Option(help="Run folder (rerun the same command to resume). Default: runs/pretrain-{model}.")] = None,
-    steps: Annotated[Optional[int], typer.Option(help=doc(P, "steps") + f" Default {P.steps}; corr {C.steps}; pose {PT.steps} (round 0); --tune-corr {J.steps}.")] = None,
-    batch_size: Annotated[Optional[int], typer.Option(help=doc(P, "batch_size") + f" Default {P.batch_size}; corr {C.batch_size}; pose {PT.batch_size}; --tune-corr {J.batch_size}.")] = None,
-    lr: Annotated[Optional[float], typer.Option(help=doc(P, "lr") + f" Default {P.lr:g}; corr {C.lr:g} (AdamW); pose {PT.lr:g} (round 0, one-cycle); --tune-corr {J.lr:g} (the policy's).")] = None,
-    lr_schedule: Annotated[str, typer.Option(help=doc(P, "lr_schedule"))] = P.lr_schedule,
-    val: Annotated[Optional[Path], typer.Option(help=doc(P, "val"))] = None,
-    device: Annotated[str, typer.Option(help=doc(P, "device"))] = P.device,
-    seed: Annotated[int, typer.Option(help=doc(P, "seed"))] = P.seed,
-    smooth: Annotated[int, typer.Option(help=doc(M, "smooth"))] = M.smooth,
-    valid_mask: Annotated[bool, typer.Option(help=doc(M, "use_valid_mask"))] = M.use_valid_mask,
-    augment: Annotated[bool, typer.Option(help=doc(P, "augment"))] = P.augment,
-    eval_every: Annotated[Optional[int], typer.Option(help=doc(P, "eval_every") + f" Default {P.eval_every}; corr {C.eval_every}; --tune-corr {J.eval_every}.")] = None,
-    checkpoint_every: Annotated[Optional[int], typer.Option(help=doc(P, "checkpoint_every") + f" Default {P.checkpoint_every}; corr {C.checkpoint_every}; --tune-corr {J.checkpoint_every}.")] = None,
-    coords: Annotated[bool, typer.Option(help=doc(M, "coords"))] = M.coords,
-    memory: Annotated[Optional[bool], typer.Option("--memory", help=doc(M, "memory"))] = M.memory,
-    head_hidden: Annotated[int, typer.Option(help=doc(M, "head_hidden"))] = M.head_hidden,
-    head_dropout: Annotated[float, typer.Option(help=doc(M, "head_dropout"))] = M.head_dropout,
-    corr: Annotated[Optional[Path], typer.Option(help=doc(M, "corr"))] = None,
-    corr_dim: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "dim"))] = CM.dim,
-    corr_layers: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "layers"))] = CM.layers,
-    dustbin: Annotated[bool, typer.Option(help="--model corr: " + doc(CM, "dustbin"))] = CM.dustbin,
-    match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
-    extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(P, "extra"))] = None,
-    init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init") + " --tune-corr: " + doc(J, "init"))] = None,
-    tune_corr: Annotated[bool, typer.Option("--tune-corr", help="Train the --init policy and its estimator together, end to end: the oracle's cross-entropy flows through the map into the estimator, beside the estimator's own loss (train/jointtrain.py). Writes a policy run whose corr/ is the tuned estimator.")] = False,
-    corr_lr: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_lr"))] = J.corr_lr,
-    corr_weight: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_weight"))] = J.corr_weight,
-    pairs: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "pairs"))] = PT.pairs,
-    pairs_seed: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "pairs_seed"))] = PT.pairs_seed,
-    val_pairs: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "val_pairs"))] = PT.val_pairs,
-    rounds: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "rounds"))] = PT.rounds,
-    round_steps: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "round_steps"))] = PT.round_steps,
-    round_lr: Annotated[float, typer.Option(help="--model pose: " + doc(PT, "round_lr"))] = PT.round_lr,
-    dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
-    pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
-) -> None:
-    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN). Rerun the same command to resume after an interruption."""
-    pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
-    if model == "pose":
-        if corr is None:
-            raise UserError("--model pose reads a correspondence estimator's maps; give --corr CORR_RUN (an `lvs pretrain --model corr` run)")
-        if dataset is not None or val is not None:
-            raise UserError("--model pose samples fresh train-split pairs and monitors on val-split pairs; drop --dataset and --val "
-                            "(choose its rounds with `lvs eval --method RUN/rounds/rK` on a val dataset)")
-        from train.posetrain import run as run_pose
+from lvs.cli.pretraincmd import pretrain  # noqa: E402  (the pretrain command, in its own file)
 
-        typer.echo(str(run_pose(PT(corr=corr, out=out or PT.out, model=PM(width=pose_width), pairs=pairs, pairs_seed=pairs_seed,
-                                   val_pairs=val_pairs, steps=pick(steps, PT.steps), rounds=rounds, round_steps=round_steps,
-                                   dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
-                                   round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
-                                   checkpoint_every=pick(checkpoint_every, PT.checkpoint_every)))))
-        return
-    if dataset is None:
-        raise UserError(f"--model {model} trains on a dataset; give --dataset DIR (an `lvs datagen --split train` output)")
-    if tune_corr:
-        if init is None:
-            raise UserError("--tune-corr needs --init: an `lvs pretrain --model lvs --corr CORR_RUN` run to tune with its estimator")
-        given = [f"--{n}" for n, v, d in (("model", model, M.name), ("corr", corr, None), ("coords", coords, M.coords),
-                                           ("head-hidden", head_hidden, M.head_hidden), ("smooth", smooth, M.smooth),
-                                           ("memory", memory, M.memory), ("lr-schedule", lr_schedule, P.lr_schedule)) if v != d]
-        if given:
-            raise UserError(f"--tune-corr takes the network and its estimator from --init, and its schedule is cosine; drop {', '.join(given)}")
-        from train.jointtrain import run as run_joint
-
-        typer.echo(str(run_joint(J(init=init, dataset=dataset, out=out or J.out, steps=pick(steps, J.steps),
-                                   batch_size=pick(batch_size, J.batch_size), lr=pick(lr, J.lr), corr_lr=corr_lr,
-                                   corr_weight=corr_weight, val=val, device=device, seed=seed, augment=augment,
-                                   eval_every=pick(eval_every, J.eval_every), checkpoint_every=pick(checkpoint_every, J.checkpoint_every),
-                                   extra=list(extra_dataset or [])))))
-        return
-    if model == "corr":
-        from train.corrtrain import run as run_corr
-
-        typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=pick(steps, C.steps), batch_size=pick(batch_size, C.batch_size),
-                                  lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=pick(eval_every, C.eval_every),
-                                  checkpoint_every=pick(checkpoint_every, C.checkpoint_every), match_weight=match_weight,
-                                  model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin), extra=list(extra_dataset or []),
-                                  init=init))))
-        return
-    steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
-    mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, memory=memory or None, head_hidden=head_hidden,
-             head_dropout=head_dropout, corr=str(corr) if corr else None)
-    cfg = P(dataset=dataset, model=mcfg, out=out or Path("runs") / f"pretrain-{model}", steps=steps, batch_size=batch_size,
-            lr=lr, lr_schedule=lr_schedule, val=val, device=device, seed=seed, augment=augment, eval_every=pick(eval_every, P.eval_every),
-            checkpoint_every=pick(checkpoint_every, P.checkpoint_every), extra=list(extra_dataset or []))
-    from train.pretrain import run
-
-    typer.echo(str(run(cfg)))
+app.command()(pretrain)
 
 
 @app.command()

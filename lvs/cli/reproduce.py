@@ -125,8 +125,8 @@ def plan(out: Path, s: Scale, workers: int) -> list[tuple[str, list[str]]]:
                                         "--method", f"pbvs-corr:{corr}@kbeta-0.1@thr0.5", "--method", "pbvs"]))
         # the pose regressor on the estimate: round 0 and 2 DAgger rounds (the rounds chosen on val200, README), 3 seeds
         pose = [r / f"pose-s{k}" for k in s.seeds]
-        for k in s.seeds:
-            steps.append((f"pretrain-pose-s{k}", ["pretrain", "--model", "pose", "--corr", corr, "--out", pose[k], "--seed", k, *s.pose_extra]))
+        for k, run in zip(s.seeds, pose):
+            steps.append((f"pretrain-pose-s{k}", ["pretrain", "--model", "pose", "--corr", corr, "--out", run, "--seed", k, *s.pose_extra]))
         steps.append(("eval-rgb-pose", ["eval", "--dataset", ds["test"], "--out", ev / "rgb-pose", "--video", 2, *method_args(pose)]))
     # object-crop goals: a mixed-goal finetune per seed, scored beside the view-trained ones
     objects = object_steps(steps, s, d, r, ds, ev, workers, pretrain, finetune) if s.objects else []
