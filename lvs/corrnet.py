@@ -275,6 +275,7 @@ class Estimator:
         self.net.to(device).eval()
         self.device, self.threshold = device, float(threshold)
         self._goal_cache: dict = {}  # the goal image's features (and its mirror's), until a new goal arrives
+        self.last_output: dict | None = None  # CorrNet.match's output of the last estimate()
         self._torch = torch
 
     def _goal(self, goal_rgb: np.ndarray, mirrored: bool = False):
@@ -297,7 +298,8 @@ class Estimator:
         with torch.inference_mode():
             g = self._goal(goal_rgb)
             c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
-            fwd = to_map(self.net.match(c, g), rgb.shape[0], self.threshold)[0]
+            self.last_output = self.net.match(c, g)  # the raw forward output (offsets, validity logit, match), for train.pose
+            fwd = to_map(self.last_output, rgb.shape[0], self.threshold)[0]
             if mirror:
                 cm = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1]))[None].to(self.device)))
                 mirrored = to_map(self.net.match(cm, self._goal(goal_rgb, mirrored=True)), rgb.shape[0], self.threshold)[0]

@@ -138,6 +138,7 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
     for args, msg in ((("--model", "pose"), "give --corr"), (("--model", "pose", "--corr", CORR, "--dataset", "x"), "drop --dataset"),
                       (("--model", "pose", "--corr", pose_run), "not a correspondence estimator"),
                       (("--model", "pose", "--corr", CORR, "--rounds", -1), "--rounds"),
+                      (("--model", "pose", "--corr", CORR, "--pose-inputs", "rgb"), "--pose-inputs must be one of map, native"),
                       (("--model", "pose", "--corr", CORR, "--no-augment", "--smooth", 3), "drop --augment, --smooth"),
                       (("--model", "lvs",), "give --dataset")):
         r = cli("pretrain", *args, "--out", tmp_path / "bad")
@@ -174,3 +175,35 @@ def test_a_shipped_pose_run_finds_its_estimator_beside_it(pose_run, tmp_path):
     (models / "pose" / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(UserError, match="estimator of pose run"):
         make_controller(str(models / "pose"), 128)
+
+
+def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(tmp_path, monkeypatch):
+    import torch
+
+    from lvs.corrnet import Estimator
+    from lvs.env import ServoNavEnv
+    from train.pose import features, mirrored, native, pooled, targets
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    obs, _ = env.reset(seed=4)
+    env.close()
+    est = Estimator(CORR, 128)
+    cmap, x = features(est, obs["rgb"], obs["goal_rgb"], "native")
+    assert x.shape == (7, 32, 32) and torch.allclose(x[:3], pooled(cmap[None])[0])
+    out = est.last_output
+    # at 128 the estimator's 1/4 output is already 32x32: the offsets are its own, unthresholded, scaled as the map's
+    assert torch.allclose(x[3:5], out["flow"][0] / 32) and torch.allclose(x[5], torch.sigmoid(out["valid_logit"][0, 0]))
+    assert 0 < float(x[6].min()) and float(x[6].max()) <= 1 and native(out, 128).shape == (1, 4, 32, 32)
+    # where the threshold keeps a whole cell the pooled map and the raw offsets agree within a pixel (the map is upsampled
+    # bilinearly, then pooled); elsewhere only the raw ones carry an offset
+    kept = x[2] == 1
+    assert kept.any() and torch.allclose(x[0][kept], x[3][kept], atol=1 / 32)
+    xm, _ = mirrored(x[None], targets(np.zeros((1, 3))))
+    assert torch.equal(xm[0, 3], -x[3].flip(-1)) and torch.equal(xm[0, 0], -x[0].flip(-1)) and torch.equal(xm[0, 5], x[5].flip(-1))
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "native"
+    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", "native", *SMALL)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "native"
+    assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 7
+    assert all(p.name.endswith("-native.npz") for p in (tmp_path / "cache" / "pose-pairs").glob("*.npz"))

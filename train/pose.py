@@ -9,7 +9,9 @@ inputs (``lvs.geometry.unicycle_command``, the oracle's K_alpha 1, K_beta -0.3):
 turns toward that pose and moves one 0.1 m step, as ``eval.pbvs`` does with its essential-matrix
 fit; ``rho`` is not needed to steer (it is learned as an auxiliary target). Where the fit reads
 only the matches, the regressor also learns what the map's shape says about pose, from exact
-simulator labels (``train.posetrain``).
+simulator labels (``train.posetrain``). With ``inputs="native"`` it also reads what the threshold
+throws away (:func:`native`): the estimator's own 1/4-resolution offsets where it doubts
+co-visibility, its co-visibility probability and how peaked its global match is.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ from lvs.geometry import HEADING_OFFSETS, K_BETA, MAX_TURN, nearest_action, pola
 POSE_KIND = "lvs-pose"
 #: the pooled map's side: the regressor reads 32 x 32 cells at every resolution
 CELLS = 32
+#: what the regressor can read (``PoseConfig.inputs``) -> its channels, besides the two coordinates
+INPUTS = {"map": 3, "native": 7}
+#: the channels holding horizontal offsets (negated by a left-right mirror)
+DU_CHANNELS = (0, 3)
 
 
 @dataclass
@@ -38,12 +44,16 @@ class PoseConfig:
     """Image size in pixels: the estimator's."""
     width: int = 64
     """Channels of the regressor's first convolutions (twice that in the deeper ones)."""
+    inputs: str = "map"
+    """What it reads: map (the estimator's thresholded map pooled to 32x32: du, dv, valid share) or native (that, plus the estimator's own 1/4-resolution offsets before the threshold, its co-visibility probability and its global match's peak probability)."""
 
     def __post_init__(self):
         if self.resolution % CELLS:
             raise UserError(f"the pose regressor pools the map to {CELLS}x{CELLS}; resolution {self.resolution} is not a multiple")
         if self.width < 8 or self.width % 8:
             raise UserError(f"--pose-width must be a positive multiple of 8 (GroupNorm of 8 groups), got {self.width}")
+        if self.inputs not in INPUTS:
+            raise UserError(f"--pose-inputs must be one of {', '.join(INPUTS)}, got {self.inputs!r}")
 
     def to_dict(self) -> dict:
         return {"kind": "pose-model", **asdict(self)}
@@ -73,6 +83,33 @@ def pooled(maps: np.ndarray):
     return x
 
 
+def native(out: dict, resolution: int):
+    """``CorrNet.match`` output -> ``(N, 4, 32, 32)``: the 1/4-resolution offsets before the
+    validity threshold (scaled as in :func:`pooled`), the co-visibility probability, and the peak
+    probability of the global match at 1/8 (how sure the match is), upsampled bilinearly."""
+    import torch
+    import torch.nn.functional as Fn
+
+    flow, logit, logp = out["flow"].float(), out["valid_logit"].float(), out["match_logp"].float()
+    h4 = flow.shape[-1]
+    h8 = math.isqrt(logp.shape[1])
+    conf = logp[..., : h8 * h8].exp().amax(-1).reshape(-1, 1, h8, h8)
+    conf = Fn.interpolate(conf, size=(h4, h4), mode="bilinear", align_corners=False)
+    x = torch.cat([flow / (resolution / 4), torch.sigmoid(logit), conf], 1)
+    return x if h4 == CELLS else Fn.adaptive_avg_pool2d(x, CELLS)
+
+
+def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
+    """The estimator's map of one pair and what the regressor reads of it, ``(C, 32, 32)``."""
+    import torch
+
+    cmap = estimator.estimate(rgb, goal_rgb)
+    x = pooled(cmap[None])
+    if inputs == "native":
+        x = torch.cat([x, native(estimator.last_output, cmap.shape[0])], 1)
+    return cmap, x[0]
+
+
 def targets(poses: np.ndarray):
     """``(N, 3)`` rows ``(alpha, psi, rho)`` -> ``(N, 5)``: sin / cos of alpha and psi, log rho."""
     import torch
@@ -90,9 +127,11 @@ def angles(out) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mirrored(x, y):
-    """A left-right mirror of pooled maps and their targets: u flipped, du, alpha and psi negated."""
+    """A left-right mirror of the regressor's inputs and their targets: u flipped, du, alpha and psi negated."""
     x, y = x.flip(-1).clone(), y.clone()
-    x[:, 0], y[:, 0], y[:, 2] = -x[:, 0], -y[:, 0], -y[:, 2]
+    for c in DU_CHANNELS[: 1 + (x.shape[1] > 3)]:
+        x[:, c] = -x[:, c]
+    y[:, 0], y[:, 2] = -y[:, 0], -y[:, 2]
     return x, y
 
 
@@ -111,7 +150,7 @@ def build(cfg: PoseConfig):
             def blk(i, o, stride):
                 return nn.Sequential(nn.Conv2d(i, o, 3, stride, 1), nn.GroupNorm(8, o), nn.ReLU())
 
-            self.features = nn.Sequential(blk(5, w, 2), blk(w, w, 1), blk(w, 2 * w, 2), blk(2 * w, 2 * w, 1), blk(2 * w, 2 * w, 2))
+            self.features = nn.Sequential(blk(INPUTS[cfg.inputs] + 2, w, 2), blk(w, w, 1), blk(w, 2 * w, 2), blk(2 * w, 2 * w, 1), blk(2 * w, 2 * w, 2))
             self.head = nn.Sequential(nn.Flatten(), nn.Linear(2 * w * (CELLS // 8) ** 2, 256), nn.ReLU(), nn.Dropout(0.2),
                                       nn.Linear(256, 5))
 
@@ -167,6 +206,7 @@ class PoseController:
         self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")  # corr as recorded
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
+        self.last_input = None  # and what it was read from
         self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
         self._cmap = None
 
@@ -191,20 +231,20 @@ class PoseController:
     def reset(self, episode) -> None:
         self.last_pose = None
 
-    def read(self, cmap: np.ndarray) -> tuple[float, float]:
-        """``(alpha, psi)`` the regressor reads from one map."""
+    def read(self, x) -> tuple[float, float]:
+        """``(alpha, psi)`` the regressor reads from its ``(C, 32, 32)`` input (:func:`features`)."""
         import torch
 
         with torch.no_grad():
-            a, p = angles(self.net(pooled(cmap[None])))
+            a, p = angles(self.net(x[None]))
         return float(a[0]), float(p[0])
 
     def act(self, observation: dict, info: dict) -> int:
         if observation["rgb"].shape[0] != self.resolution:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
-        self._cmap = self.estimator.estimate(observation["rgb"], observation["goal_rgb"])
-        alpha, psi = self.last_pose = self.read(self._cmap)
+        self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
+        alpha, psi = self.last_pose = self.read(self.last_input)
         turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_beta=self.k_beta,
                                 max_turn=self.max_turn)[1]
         self._values = -np.abs(np.asarray(HEADING_OFFSETS) - turn).astype(np.float32)

@@ -49,28 +49,31 @@ def _save_npz(path: Path, **arrays) -> None:
     os.replace(tmp, path)
 
 
-def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None = None, chunk: int = CHUNK) -> Path:
-    """``$LVS_CACHE/pose-pairs/<split>-<n>-s<seed>-<estimator>.npz`` with ``x`` (N, 3, 32, 32)
-    float16 and ``pose`` (N, 3) float32; built (resumably, under a lock) when missing."""
-    path = cache_dir() / "pose-pairs" / f"{split}-{n}-s{seed}-{estimator_key(corr)}.npz"  # the chunk size does not change the pairs
+def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None = None, chunk: int = CHUNK,
+                 inputs: str = "map") -> Path:
+    """``$LVS_CACHE/pose-pairs/<split>-<n>-s<seed>-<estimator>[-<inputs>].npz`` with ``x`` (N, C, 32,
+    32) float16 (``train.pose.features``) and ``pose`` (N, 3) float32; built (resumably, under a
+    lock) when missing."""
+    kind = "" if inputs == "map" else f"-{inputs}"  # the chunk size does not change the pairs
+    path = cache_dir() / "pose-pairs" / f"{split}-{n}-s{seed}-{estimator_key(corr)}{kind}.npz"
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:  # several seeds started together: one builds, the others wait
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not path.exists():
-            _build(path, split, n, seed, corr, resolution, desc, chunk)
+            _build(path, split, n, seed, corr, resolution, desc, chunk, inputs)
     return path
 
 
-def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None, chunk: int) -> None:
+def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None, chunk: int, inputs: str) -> None:
     import torch
     from tqdm import tqdm
 
     from lvs.corrnet import Estimator
     from lvs.env import ServoNavEnv
     from lvs.proc import use_servo_threads
-    from train.pose import pooled, pose_targets
+    from train.pose import features, pose_targets
 
     parts = path.with_suffix(".parts")
     parts.mkdir(parents=True, exist_ok=True)
@@ -89,7 +92,7 @@ def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: in
             for _ in range(min(chunk, n - c * chunk)):
                 ep = env.sample_episode(rng)
                 obs, _ = env.reset(options={"episode": ep})
-                maps.append(pooled(est.estimate(obs["rgb"], obs["goal_rgb"])[None])[0].half().numpy())
+                maps.append(features(est, obs["rgb"], obs["goal_rgb"], inputs)[1].half().numpy())
                 poses.append(pose_targets(ep.start_pose, ep.goal_pose))
                 bar.update(1)
             _save_npz(parts / f"chunk-{c:04d}.npz", x=np.stack(maps), pose=np.array(poses, np.float32),
@@ -105,7 +108,7 @@ def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: in
 
 def visited_states(controller, split: str, episodes: int, seed: int | list[int], out: Path, desc: str = "dagger") -> dict:
     """Drive ``controller`` (a ``train.pose.PoseController``) on ``episodes`` fresh episodes of
-    ``split``; write every state it acted in, its pooled map and the goal's exact pose from there,
+    ``split``; write every state it acted in, what the regressor read there and the goal's exact pose from there,
     to ``out`` (npz, atomically). Returns the rollouts' success rate and the state count."""
     import torch
     from tqdm import tqdm
@@ -113,7 +116,7 @@ def visited_states(controller, split: str, episodes: int, seed: int | list[int],
     from lvs.env import ServoNavEnv
     from lvs.proc import use_servo_threads
     from lvs.rollout import run_episode
-    from train.pose import pooled, pose_targets
+    from train.pose import pose_targets
 
     threads = use_servo_threads()
     env = ServoNavEnv(scenes=split, resolution=controller.resolution)
@@ -121,7 +124,7 @@ def visited_states(controller, split: str, episodes: int, seed: int | list[int],
     X, P, ok = [], [], []
 
     def keep(obs, info, action, reward, term, trunc, ninfo, c):
-        X.append(pooled(c.explain().correspondence[None])[0].half().numpy())
+        X.append(c.last_input.half().numpy())
         P.append(pose_targets(info["pose"], info["goal"]))
 
     try:

@@ -92,6 +92,8 @@ class PoseTrainConfig:
 
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
         d["model"]["corr"] = d["corr"]
+        if d["model"].get("inputs") == "map":
+            d["model"].pop("inputs")  # the default: a run made before the option existed is the same run
         d["estimator"] = estimator_key(self.corr)  # the estimator's weights: retrained in place, it is another run
         for k in ("out", "rounds", "device", "eval_every", "checkpoint_every"):
             d.pop(k)
@@ -199,10 +201,10 @@ def run(cfg: PoseTrainConfig) -> Path:
     finished = {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items() if k == "round"} if resuming else {}
     write_json_atomic(run_dir / "config.json", {**full_cfg, "model": cfg.model.to_dict(), **finished})  # round: of the top-level weights
     res = cfg.model.resolution
-    data = [first_frames("train", cfg.pairs, cfg.pairs_seed, cfg.corr, res, "pose pairs (train, round 0)")]
+    data = [first_frames("train", cfg.pairs, cfg.pairs_seed, cfg.corr, res, "pose pairs (train, round 0)", inputs=cfg.model.inputs)]
     val = None
     if cfg.val_pairs:
-        v = np.load(first_frames("val", cfg.val_pairs, cfg.pairs_seed + 1, cfg.corr, res, "pose pairs (val, monitor)"))
+        v = np.load(first_frames("val", cfg.val_pairs, cfg.pairs_seed + 1, cfg.corr, res, "pose pairs (val, monitor)", inputs=cfg.model.inputs))
         val = (torch.from_numpy(v["x"].astype(np.float32)), v["pose"])
 
     def offset(k: int) -> int:  # the global step at the start of round k

@@ -56,6 +56,7 @@ def pretrain(
     round_lr: Annotated[float, typer.Option(help="--model pose: " + doc(PT, "round_lr"))] = PT.round_lr,
     dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
     pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
+    pose_inputs: Annotated[str, typer.Option(help="--model pose: " + doc(PM, "inputs"))] = PM.inputs,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
@@ -77,7 +78,7 @@ def pretrain(
             raise UserError(f"--model pose has its own network and schedule (--pose-width, --lr, --round-lr); drop {', '.join(given)}")
         from train.posetrain import run as run_pose
 
-        typer.echo(str(run_pose(PT(corr=corr, out=out or PT.out, model=PM(width=pose_width), pairs=pairs, pairs_seed=pairs_seed,
+        typer.echo(str(run_pose(PT(corr=corr, out=out or PT.out, model=PM(width=pose_width, inputs=pose_inputs), pairs=pairs, pairs_seed=pairs_seed,
                                    val_pairs=val_pairs, steps=pick(steps, PT.steps), rounds=rounds, round_steps=round_steps,
                                    dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
                                    round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
