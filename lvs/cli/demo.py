@@ -12,7 +12,7 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
     demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune (700 keeps a cold demo near 15 min on a 2-core AVX2 CPU).")] = 700,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies and IBVS driven by its map), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
+    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies, IBVS, PBVS and the shipped pose regressor models/pose-128 driven by its map), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
@@ -57,12 +57,13 @@ def demo(
     from eval.corrsuite import markdown
 
     typer.echo(markdown(cres), nl=False)
-    typer.echo("[demo] eval on the held-out test episodes (the @corr and pbvs-corr rows see RGB only: the estimator's map, no depth; "
-               "pbvs-corr steers by the planar essential matrix of the estimated matches)")
+    typer.echo("[demo] eval on the held-out test episodes (the @corr, pbvs-corr and pose-128 rows see RGB only: the estimator's map, no depth; "
+               "pbvs-corr steers by the planar essential matrix of the estimated matches, pose-128 by a pose regressor trained on them)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
                                        f"{ft_dir}/best", f"{ft_dir}@corr:{corr}",
-                                       f"pbvs-corr:{corr}-ft@kbeta-0.1@thr0.5"],  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
+                                       f"pbvs-corr:{corr}-ft@kbeta-0.1@thr0.5",  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
+                                       str(corr.parent / "pose-128")],  # the learned pose regressor on corr-128-ft's map (lvs pretrain --model pose, seed 0; README)
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
