@@ -275,6 +275,9 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             out["pose_regressor_ms_batch1"] = round(median_ms(lambda: pose.net(pooled(np.zeros((1, resolution, resolution, 3), np.float32))), 50), 2)
         out["servo_step_ms_estimator_plus_pose"] = round(
             median_ms(lambda: pose.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        native = PoseController(build_pose(PoseConfig(resolution=resolution, inputs="native")).eval(), estimator=est)  # --pose-inputs native
+        out["servo_step_ms_estimator_plus_pose_native"] = round(
+            median_ms(lambda: native.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         torch.set_num_threads(threads)
         out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures
