@@ -110,17 +110,24 @@ def make_pbvs(method: str, seed: int = 0):
     return ctrl
 
 
-POSE_OPTIONS = "@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default)"
+POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default), "
+                "@odo or @odoSIGMA (fuse the episode's readings with the odometry, eval.goalfilter; SIGMA in deg, 6 by default)")
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kbetaK][@turnDEG]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kbetaK][@turnDEG][@odo[SIGMA]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
+    odo = None
     for o in opts:
+        if (mo := re.fullmatch(r"odo(\d+\.?\d*)?", o)) is not None:
+            odo = float(mo.group(1) or 6.0)
+            if odo <= 0:
+                raise UserError(f"@odo's sigma must be positive in {method!r}")
+            continue
         m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown pose-regressor option @{o} in {method!r}; use {POSE_OPTIONS}")
@@ -132,6 +139,10 @@ def make_pose(method: str, resolution: int):
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
+    if odo is not None:
+        from eval.goalfilter import filtered_pose
+
+        filtered_pose(ctrl, odo)
     return ctrl
 
 

@@ -207,3 +207,33 @@ def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(t
     assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "native"
     assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 7
     assert all(p.name.endswith("-native.npz") for p in (tmp_path / "cache" / "pose-pairs").glob("*.npz"))
+
+
+def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
+    """On the shipped regressor (a tiny one collides): the filter moves exactly as the env moves the robot."""
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose, wrap
+    from lvs.rollout import run_episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    start = env.world_for("textured_0000").scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    goal = start
+    for a in [3, 4, 4, 3, 3, 2, 3, 3]:
+        goal = step_pose(goal, a)
+    ctrl = make_controller("models/pose-128@odo8", 128)
+    assert ctrl.filter.kappa == pytest.approx(1 / math.radians(8) ** 2)
+    reads = []
+    rec = run_episode(env, ctrl, Episode("textured_0000", start, goal), on_step=lambda *a: reads.append(a[-1].last_pose))
+    x, y, th = env.pose
+    env.close()
+    assert not rec.collision and ctrl.filter.updates == rec.steps == len(reads) > 1
+    dx, dy, c, s = x - start[0], y - start[1], math.cos(start[2]), math.sin(start[2])
+    fx, fy, fth = ctrl.filter.pose  # the odometry frame is the start pose
+    assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
+    assert abs(wrap(fth - (th - start[2]))) < 1e-6
+    ctrl.reset(None)
+    assert ctrl.filter.updates == 0
+    with pytest.raises(UserError, match="sigma must be positive"):
+        make_controller(f"{pose_run}@odo0", 128)

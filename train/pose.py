@@ -244,7 +244,11 @@ class PoseController:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
         self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
-        alpha, psi = self.last_pose = self.read(self.last_input)
+        self.last_pose = self.read(self.last_input)
+        return self.steer(*self.last_pose)
+
+    def steer(self, alpha: float, psi: float) -> int:
+        """The action toward the goal at bearing ``alpha`` and relative heading ``psi``."""
         turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_beta=self.k_beta,
                                 max_turn=self.max_turn)[1]
         self._values = -np.abs(np.asarray(HEADING_OFFSETS) - turn).astype(np.float32)
