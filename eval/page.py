@@ -31,7 +31,7 @@ from eval.pageplots import curves_plot, pretrain_plot
 from lvs.errors import UserError
 from lvs.metrics import chosen_success
 
-RUN_KINDS = ("lvs-pretrain", "lvs-finetune")
+RUN_KINDS = ("lvs-pretrain", "lvs-finetune", "lvs-pose")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
                 "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage",
                 "detector": "Object goals from an imperfect detector", "corr": "Correspondence from RGB alone (against the GT map)"}
@@ -60,7 +60,7 @@ def classify(paths: list[Path]) -> tuple[list, list, list]:
         elif (cfg := _read(p / "config.json")).get("kind") in RUN_KINDS:
             runs.append((p, cfg))
         else:
-            raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune) nor an `lvs eval` "
+            raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune, or a pose run) nor an `lvs eval` "
                             "results folder (results.json); give only such folders")
     scored = [(p, r) for p, r in evals if _scored(r)]
     chosen = [(p, r) for p, r in evals if not _scored(r)]
@@ -187,6 +187,9 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
         ident = cfg.get("identity", {})
         val = val_of(cfg)
         m = read_metrics(p) if (p / "metrics.jsonl").exists() else []
+        if cfg["kind"] == "lvs-pose":
+            rows.append(_pose_row(p, cfg, m))
+            continue
         ft = cfg["kind"] == "lvs-finetune"
         key, at = ("eval_success_rate", "updates") if ft else ("val_accuracy", "step")
         score = (lambda x: chosen_success(x, "eval_")) if ft else (lambda x: x[key])  # what chose best/
@@ -197,6 +200,19 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
                      str(cfg.get("steps", "?")), f"{val[0]} ({val[1]}{' - chosen on test' if val[1] == 'test' else ''})" if val else "– (none)",
                      f(ev[0] if ev else None), f"{f(best)} ({best[at]})" if best else "–", f(ev[-1] if ev else None)])
     return rows
+
+
+def _pose_row(p: Path, cfg: dict, m: list[dict]) -> list[str]:
+    """A pose regressor's row: nothing chooses its weights (each round keeps its last; the rounds are
+    fixed), so the val columns give the monitor's median bearing error on val first frames."""
+    ident = cfg.get("identity", {})
+    ev = [x for x in m if "val_alpha_median_deg" in x]
+    f = lambda x: f"{x['val_alpha_median_deg']:.1f}° bearing" if x else "–"  # noqa: E731
+    best = min(ev, key=lambda x: x["val_alpha_median_deg"]) if ev else None
+    steps = ident.get("steps", 0) + cfg.get("rounds", 0) * ident.get("round_steps", 0)
+    return [p.name, "pose", f"pose ({cfg.get('model', {}).get('inputs', 'map')}), round {cfg.get('round', '?')}",
+            str(ident.get("seed", "?")), str(steps), "– (nothing; the rounds are fixed, the monitor is on val pairs)",
+            f(ev[0] if ev else None), f"{f(best)} ({best['step']})" if best else "–", f(ev[-1] if ev else None)]
 
 
 def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen: list[tuple[Path, dict]],

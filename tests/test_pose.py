@@ -130,6 +130,16 @@ def test_the_regressor_servos_in_lvs_eval(pose_run, tmp_path):
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert list(res["methods"]) == [str(pose_run), f"{pose_run}@kbeta-0.1@turn30"]
     assert all(m["episodes"] == 2 for m in res["methods"].values())
+    # the results page takes the run folder beside its evaluation
+    r = cli("report", "page", tmp_path / "ev", pose_run, "--out", tmp_path / "page")
+    assert r.returncode == 0, r.stderr
+    page = (tmp_path / "page" / "README.md").read_text()
+    import re
+
+    cfg = json.loads((pose_run / "config.json").read_text())  # round 0, or 1 after the DAgger test extended it
+    steps = 6 + cfg["rounds"] * 4
+    assert re.search(rf"\| pose \| pose \| pose \(map\), round {cfg['round']} \| 0 \| {steps} \| – \(nothing;", page), page
+    assert "° bearing" in page
 
 
 def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
