@@ -112,25 +112,3 @@ class GoalFilter:
         i = int(np.argmax(self.log_pos))
         return float(self.gx[i]), float(self.gy[i])
 
-
-def filtered_pose(controller, sigma_deg: float = SIGMA_DEG):
-    """``RUN@odo[SIGMA]`` of a pose regressor (``train.pose.PoseController``): each step's reading
-    of the goal's bearing and heading is one more measurement of the static goal in the odometry
-    frame, and the controller steers by the filter's modes instead of the last reading."""
-    gf = GoalFilter(sigma_deg)
-    reset, steer = controller.reset, controller.steer
-
-    def filtered_reset(episode) -> None:
-        reset(episode)
-        gf.reset()
-
-    def filtered_steer(alpha: float, psi: float) -> int:
-        from lvs.geometry import HEADING_OFFSETS, STEP_FORWARD
-
-        gf.update(alpha, psi)
-        action = steer(*gf.estimate())
-        gf.move(STEP_FORWARD, HEADING_OFFSETS[action])  # the odometry of the step about to be executed
-        return action
-
-    controller.reset, controller.steer, controller.filter = filtered_reset, filtered_steer, gf
-    return controller

@@ -140,9 +140,9 @@ def make_pose(method: str, resolution: int):
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
     if odo is not None:
-        from eval.goalfilter import filtered_pose
+        from eval.goalfilter import GoalFilter
 
-        filtered_pose(ctrl, odo)
+        ctrl.filter = GoalFilter(odo)
     return ctrl
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from lvs.controllers import Explanation
 from lvs.errors import UserError
-from lvs.geometry import HEADING_OFFSETS, K_BETA, MAX_TURN, nearest_action, polar_errors, unicycle_command, wrap
+from lvs.geometry import HEADING_OFFSETS, K_BETA, MAX_TURN, STEP_FORWARD, nearest_action, polar_errors, unicycle_command, wrap
 
 POSE_KIND = "lvs-pose"
 #: the pooled map's side: the regressor reads 32 x 32 cells at every resolution
@@ -207,6 +207,7 @@ class PoseController:
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
         self.last_input = None  # and what it was read from
+        self.filter = None  # RUN@odo: a goal filter (eval.goalfilter.GoalFilter) fusing the readings with the odometry
         self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
         self._cmap = None
 
@@ -230,6 +231,8 @@ class PoseController:
 
     def reset(self, episode) -> None:
         self.last_pose = None
+        if self.filter is not None:
+            self.filter.reset()
 
     def read(self, x) -> tuple[float, float]:
         """``(alpha, psi)`` the regressor reads from its ``(C, 32, 32)`` input (:func:`features`)."""
@@ -244,8 +247,14 @@ class PoseController:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
         self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
-        self.last_pose = self.read(self.last_input)
-        return self.steer(*self.last_pose)
+        alpha, psi = self.last_pose = self.read(self.last_input)
+        if self.filter is not None:
+            self.filter.update(alpha, psi)
+            alpha, psi = self.filter.estimate()
+        action = self.steer(alpha, psi)
+        if self.filter is not None:
+            self.filter.move(STEP_FORWARD, HEADING_OFFSETS[action])  # the odometry of the step about to be executed
+        return action
 
     def steer(self, alpha: float, psi: float) -> int:
         """The action toward the goal at bearing ``alpha`` and relative heading ``psi``."""
