@@ -148,7 +148,7 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
     for args, msg in ((("--model", "pose"), "give --corr"), (("--model", "pose", "--corr", CORR, "--dataset", "x"), "drop --dataset"),
                       (("--model", "pose", "--corr", pose_run), "not a correspondence estimator"),
                       (("--model", "pose", "--corr", CORR, "--rounds", -1), "--rounds"),
-                      (("--model", "pose", "--corr", CORR, "--pose-inputs", "rgb"), "--pose-inputs must be one of map, native"),
+                      (("--model", "pose", "--corr", CORR, "--pose-inputs", "depth"), "--pose-inputs must be one of map, native, rgb"),
                       (("--model", "pose", "--corr", CORR, "--no-augment", "--smooth", 3), "drop --augment, --smooth"),
                       (("--model", "lvs",), "give --dataset")):
         r = cli("pretrain", *args, "--out", tmp_path / "bad")
@@ -217,6 +217,36 @@ def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(t
     assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "native"
     assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 7
     assert all(p.name.endswith("-native.npz") for p in (tmp_path / "cache" / "pose-pairs").glob("*.npz"))
+
+
+def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path, monkeypatch):
+    import torch
+
+    from lvs.corrnet import Estimator
+    from lvs.env import ServoNavEnv
+    from train.pose import features, mirrored, pooled, recoloured, targets
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    obs, _ = env.reset(seed=5)
+    env.close()
+    cmap, x = features(Estimator(CORR, 128), obs["rgb"], obs["goal_rgb"], "rgb")
+    assert x.shape == (9, 32, 32) and torch.allclose(x[:3], pooled(cmap[None])[0])
+    # each image's 4x4 block means, in [-0.5, 0.5], the current image first
+    blocks = obs["rgb"].astype(np.float64).reshape(32, 4, 32, 4, 3).mean((1, 3)) / 255 - 0.5
+    gblocks = obs["goal_rgb"].astype(np.float64).reshape(32, 4, 32, 4, 3).mean((1, 3)) / 255 - 0.5
+    assert np.allclose(x[3:6].permute(1, 2, 0).numpy(), blocks, atol=1e-5) and np.allclose(x[6:].permute(1, 2, 0).numpy(), gblocks, atol=1e-5)
+    xm, _ = mirrored(x[None], targets(np.zeros((1, 3))))
+    assert torch.equal(xm[0, 0], -x[0].flip(-1)) and torch.equal(xm[0, 3:], x[3:].flip(-1))  # images are flipped, never negated
+    xb = torch.stack([x, xm[0]])
+    rc = recoloured(xb, np.array([[2, 0, 1], [0, 1, 2]]))
+    assert torch.equal(rc[0, :3], x[:3]) and torch.equal(rc[0, 3], x[5]) and torch.equal(rc[0, 6], x[8]) and torch.equal(rc[0, 7], x[6])
+    assert torch.equal(rc[1], xm[0]) and torch.equal(recoloured(xb[:, :3], np.zeros((2, 3), int)), xb[:, :3])  # map inputs pass
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "rgb"
+    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", "rgb", *SMALL)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "rgb"
+    assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 9
 
 
 def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):

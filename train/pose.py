@@ -11,7 +11,10 @@ fit; ``rho`` is not needed to steer (it is learned as an auxiliary target). Wher
 only the matches, the regressor also learns what the map's shape says about pose, from exact
 simulator labels (``train.posetrain``). With ``inputs="native"`` it also reads what the threshold
 throws away (:func:`native`): the estimator's own 1/4-resolution offsets where it doubts
-co-visibility, its co-visibility probability and how peaked its global match is.
+co-visibility, its co-visibility probability and how peaked its global match is. With
+``inputs="rgb"`` it reads, beside the map, the two images themselves at 32 x 32 (:func:`images`):
+in the flat-shaded scenes the estimator finds few matches, but the layout of walls and floor still
+says where the goal is.
 """
 
 from __future__ import annotations
@@ -31,9 +34,11 @@ POSE_KIND = "lvs-pose"
 #: the pooled map's side: the regressor reads 32 x 32 cells at every resolution
 CELLS = 32
 #: what the regressor can read (``PoseConfig.inputs``) -> its channels, besides the two coordinates
-INPUTS = {"map": 3, "native": 7}
-#: the channels holding horizontal offsets (negated by a left-right mirror)
-DU_CHANNELS = (0, 3)
+INPUTS = {"map": 3, "native": 7, "rgb": 9}
+#: the channels holding horizontal offsets (negated by a left-right mirror), by the number of input channels
+DU_CHANNELS = {3: (0,), 7: (0, 3), 9: (0,)}
+#: the first channels of the current and goal images with ``inputs="rgb"``
+RGB_CHANNELS = (3, 6)
 
 
 @dataclass
@@ -45,7 +50,7 @@ class PoseConfig:
     width: int = 64
     """Channels of the regressor's first convolutions (twice that in the deeper ones)."""
     inputs: str = "map"
-    """What it reads: map (the estimator's thresholded map pooled to 32x32: du, dv, valid share) or native (that, plus the estimator's own 1/4-resolution offsets before the threshold, its co-visibility probability and its global match's peak probability)."""
+    """What it reads: map (the estimator's thresholded map pooled to 32x32: du, dv, valid share); native (that, plus the estimator's own 1/4-resolution offsets before the threshold, its co-visibility probability and its global match's peak probability); or rgb (the map, plus the current and goal images average-pooled to 32x32)."""
 
     def __post_init__(self):
         if self.resolution % CELLS:
@@ -99,6 +104,16 @@ def native(out: dict, resolution: int):
     return x if h4 == CELLS else Fn.adaptive_avg_pool2d(x, CELLS)
 
 
+def images(rgb: np.ndarray, goal_rgb: np.ndarray):
+    """One pair's ``(R, R, 3)`` uint8 images -> ``(1, 6, 32, 32)``: each average-pooled to 32 x 32
+    and scaled to [-0.5, 0.5], the current image's channels first."""
+    import torch
+    import torch.nn.functional as Fn
+
+    x = torch.from_numpy(np.concatenate([rgb, goal_rgb], -1).astype(np.float32)).permute(2, 0, 1)[None]
+    return Fn.avg_pool2d(x, x.shape[-1] // CELLS) / 255.0 - 0.5
+
+
 def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
     """The estimator's map of one pair and what the regressor reads of it, ``(C, 32, 32)``."""
     import torch
@@ -107,6 +122,8 @@ def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "ma
     x = pooled(cmap[None])
     if inputs == "native":
         x = torch.cat([x, native(estimator.last_output, cmap.shape[0])], 1)
+    elif inputs == "rgb":
+        x = torch.cat([x, images(rgb, goal_rgb)], 1)
     return cmap, x[0]
 
 
@@ -129,10 +146,23 @@ def angles(out) -> tuple[np.ndarray, np.ndarray]:
 def mirrored(x, y):
     """A left-right mirror of the regressor's inputs and their targets: u flipped, du, alpha and psi negated."""
     x, y = x.flip(-1).clone(), y.clone()
-    for c in DU_CHANNELS[: 1 + (x.shape[1] > 3)]:
+    for c in DU_CHANNELS[x.shape[1]]:
         x[:, c] = -x[:, c]
     y[:, 0], y[:, 2] = -y[:, 0], -y[:, 2]
     return x, y
+
+
+def recoloured(x, perms):
+    """``inputs="rgb"`` batches with each pair's colour channels permuted by its row of ``perms``
+    (``(N, 3)``, the same for both images), as the estimator is trained: the test scenes' colours
+    and textures are unseen. Other inputs pass through."""
+    import torch
+
+    if x.shape[1] != INPUTS["rgb"]:
+        return x
+    perms = torch.as_tensor(perms, device=x.device)
+    idx = torch.cat([torch.arange(3, device=x.device).expand(len(x), 3)] + [c + perms for c in RGB_CHANNELS], 1)
+    return torch.gather(x, 1, idx[:, :, None, None].expand_as(x))
 
 
 def build(cfg: PoseConfig):

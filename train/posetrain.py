@@ -143,7 +143,7 @@ def train_round(cfg: PoseTrainConfig, k: int, net, data: list[Path], val, log, o
     import torch.nn.functional as Fn
     from tqdm import tqdm
 
-    from train.pose import mirrored
+    from train.pose import INPUTS, mirrored, recoloured
     from train.rundir import Checkpoints
 
     steps, peak = (cfg.steps, cfg.lr) if k == 0 else (cfg.round_steps, cfg.round_lr)
@@ -163,6 +163,8 @@ def train_round(cfg: PoseTrainConfig, k: int, net, data: list[Path], val, log, o
             flip = torch.from_numpy(rng.random(len(i)) < 0.5).to(cfg.device)
             xm, ym = mirrored(x, y)
             x, y = torch.where(flip[:, None, None, None], xm, x), torch.where(flip[:, None], ym, y)
+            if x.shape[1] == INPUTS["rgb"]:
+                x = recoloured(x, np.argsort(rng.random((len(i), 3)), 1))
             loss = Fn.smooth_l1_loss(net(x), y, beta=0.1)
             if not math.isfinite(loss.item()):
                 raise Diverged(f"loss became {loss.item()} at round {k} step {step + 1}; the last checkpoint in {cfg.out} is kept")
