@@ -6,7 +6,8 @@ pictures and videos copied under ``OUT/assets/``:
 - for every evaluation folder, its table with the paper's numbers beside ours (``eval.suites``),
   methods that differ only in their training ``--seed`` grouped into one row: the mean success, the
   spread across seeds and each seed's rate with its 95% Wilson interval; then its plots and videos;
-- the training runs: what chose their checkpoints (the ``--val`` split) and their learning curves,
+- the training runs (pretrain, finetune, pose regressor and correspondence estimator runs): what
+  chose their checkpoints (the ``--val`` split) and their learning curves,
   with the test success of the evaluated snapshots (``evals/update-N/``) where an evaluation holds them.
 
 Evaluations on a val (or train) split are shown after the scores, each marked as what chose a
@@ -27,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from eval.pageplots import curves_plot, pretrain_plot
+from eval.pageplots import corr_plot, curves_plot, pretrain_plot
 from lvs.errors import UserError
 from lvs.metrics import chosen_success
 
-RUN_KINDS = ("lvs-pretrain", "lvs-finetune", "lvs-pose")
+RUN_KINDS = ("lvs-pretrain", "lvs-finetune", "lvs-pose", "lvs-corr")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
                 "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage",
                 "detector": "Object goals from an imperfect detector", "corr": "Correspondence from RGB alone (against the GT map)"}
@@ -60,7 +61,7 @@ def classify(paths: list[Path]) -> tuple[list, list, list]:
         elif (cfg := _read(p / "config.json")).get("kind") in RUN_KINDS:
             runs.append((p, cfg))
         else:
-            raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune, or a pose run) nor an `lvs eval` "
+            raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune, a pose regressor or a correspondence estimator) nor an `lvs eval` "
                             "results folder (results.json); give only such folders")
     scored = [(p, r) for p, r in evals if _scored(r)]
     chosen = [(p, r) for p, r in evals if not _scored(r)]
@@ -187,8 +188,8 @@ def run_rows(runs: list[tuple[Path, dict]]) -> list[list[str]]:
         ident = cfg.get("identity", {})
         val = val_of(cfg)
         m = read_metrics(p) if (p / "metrics.jsonl").exists() else []
-        if cfg["kind"] == "lvs-pose":
-            rows.append(_pose_row(p, cfg, m))
+        if cfg["kind"] in ("lvs-pose", "lvs-corr"):
+            rows.append((_pose_row if cfg["kind"] == "lvs-pose" else _corr_row)(p, cfg, m))
             continue
         ft = cfg["kind"] == "lvs-finetune"
         key, at = ("eval_success_rate", "updates") if ft else ("val_accuracy", "step")
@@ -213,6 +214,20 @@ def _pose_row(p: Path, cfg: dict, m: list[dict]) -> list[str]:
     return [p.name, "pose", f"pose ({cfg.get('model', {}).get('inputs', 'map')}), round {cfg.get('round', '?')}",
             str(ident.get("seed", "?")), str(steps), "– (nothing; the rounds are fixed, the monitor is on val pairs)",
             f(ev[0] if ev else None), f"{f(best)} ({best['step']})" if best else "–", f(ev[-1] if ev else None)]
+
+
+def _corr_row(p: Path, cfg: dict, m: list[dict]) -> list[str]:
+    """A correspondence estimator's row: its ``best/`` is the lowest 16x16 pooled end-point error on
+    the --val pairs, so the val columns give that error in px (lower is better)."""
+    ident, mod = cfg.get("identity", {}), cfg.get("model", {})
+    val = val_of(cfg)
+    ev = [x for x in m if "val_pooled16_epe_px" in x]
+    f = lambda x: f"{x['val_pooled16_epe_px']:.2f} px pooled" if x else "–"  # noqa: E731
+    best = min(ev, key=lambda x: x["val_pooled16_epe_px"]) if ev else None
+    chose = f"{val[0]} ({val[1]}{' - chosen on test' if val[1] == 'test' else ''}), 16x16 pooled EPE" if val else "– (none)"
+    return [p.name, "corr", f"corr (dim {mod.get('dim', '?')}, {mod.get('layers', '?')} layers)", str(ident.get("seed", "?")),
+            str(cfg.get("steps", "?")), chose, f(ev[0] if ev else None), f"{f(best)} ({best['step']})" if best else "–",
+            f(ev[-1] if ev else None)]
 
 
 def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen: list[tuple[Path, dict]],
@@ -258,6 +273,11 @@ def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen
         plot = pretrain_plot(runs, out)
         if plot is not None:
             blocks.append(("p", "Pretrain learning curves: action accuracy on the val frames (points) and on training batches (faint)."))
+            blocks.append(("img", str(plot.relative_to(out))))
+        plot = corr_plot(runs, out)
+        if plot is not None:
+            blocks.append(("p", "Correspondence estimator curves: end-point error on the val pairs, per pixel (points) and "
+                                "after the policy's 16x16 pooling (squares; it chooses best/), and on training batches (faint)."))
             blocks.append(("img", str(plot.relative_to(out))))
         plot = curves_plot(runs, scored, out)
         if plot is not None:

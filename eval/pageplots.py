@@ -81,3 +81,29 @@ def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
         ax.plot([x["step"] for x in va], [100 * x["val_accuracy"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val")
     return _save(fig, ax, "optimizer steps", "action accuracy [%] (faint: training batches)", "lower right",
                  out / "assets" / "pretrain-curves.png")
+
+
+def corr_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
+    """End-point error of every correspondence estimator run against optimizer steps: on training
+    batches, and per pixel and 16x16-pooled on its val pairs."""
+    from train.rundir import read_metrics
+
+    corr = [(p, c) for p, c in runs if c["kind"] == "lvs-corr" and (p / "metrics.jsonl").exists()]
+    if not corr:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4))
+    for i, (p, _) in enumerate(corr):
+        m, col = read_metrics(p), f"C{i % 10}"
+        tr = [x for x in m if "epe" in x]
+        va = [x for x in m if "val_pooled16_epe_px" in x]
+        ax.plot([x["step"] for x in tr], [x["epe"] for x in tr], "-", color=col, alpha=0.35, lw=1)
+        ax.plot([x["step"] for x in va], [x["val_epe_px"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val EPE")
+        ax.plot([x["step"] for x in va], [x["val_pooled16_epe_px"] for x in va], "s--", color=col, ms=3,
+                label=f"{p.name}: val 16x16 pooled")
+    return _save(fig, ax, "optimizer steps", "end-point error [px] (faint: training batches)", "upper right",
+                 out / "assets" / "corr-curves.png")

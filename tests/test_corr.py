@@ -114,7 +114,7 @@ def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val):
     assert steps.count(6) >= 1 and max(steps) == 7
 
 
-def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_datasets, tmp_path):
+def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_datasets, tiny_val, tmp_path):
     _, test = tiny_datasets
     r = cli("eval", "--suite", "corr", "--dataset", test, "--out", tmp_path / "ev", "--method", f"corr:{corr_run}")
     assert r.returncode == 0, r.stderr
@@ -123,10 +123,16 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
     for m in res["methods"].values():
         assert 0 <= m["valid_iou"] <= 1 and m["ms_per_pair"] > 0 and m["pooled16_epe_px"] >= 0
     assert (tmp_path / "ev" / "corr_examples.png").exists()
-    r = cli("report", "page", tmp_path / "ev", "--out", tmp_path / "report")  # the results page shows the table
+    r = cli("report", "page", tmp_path / "ev", corr_run, "--out", tmp_path / "report")  # the results page shows the table
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "report" / "README.md").read_text()
     assert "Correspondence from RGB alone" in page and "16x16 pooled EPE px" in page and "corr_examples.png" in page
+    # and the estimator's run: what chose its best/ and the pooled error there, which the run's metrics hold
+    ev = [json.loads(x) for x in (corr_run / "metrics.jsonl").read_text().splitlines() if "val_pooled16_epe_px" in x]
+    best = min(ev, key=lambda x: x["val_pooled16_epe_px"])
+    assert f"| {corr_run.name} | corr | corr (dim 64, 2 layers) | 0 |" in page, page
+    assert f"{tiny_val.name} (val), 16x16 pooled EPE | {ev[0]['val_pooled16_epe_px']:.2f} px pooled | {best['val_pooled16_epe_px']:.2f} px pooled ({best['step']})" in page, page
+    assert (tmp_path / "report" / "assets" / "corr-curves.png").stat().st_size > 0
 
 
 def test_policy_and_ibvs_run_on_the_estimated_map(corr_run, tiny_datasets, tmp_path):
