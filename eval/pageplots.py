@@ -1,5 +1,6 @@
 """The results page's training plots (``lvs report page``): learning curves of the finetune runs
-(val success, and the test success of evaluated snapshots) and of the pretrain runs."""
+(val success, and the test success of evaluated snapshots), of the pretrain runs and of the
+correspondence estimator runs."""
 
 from __future__ import annotations
 
@@ -13,21 +14,15 @@ def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], o
     ``evals/update-N/`` snapshots, their test success: one line pair per seed."""
     from train.rundir import read_metrics
 
-    ft = [(p, c) for p, c in runs if c["kind"] == "lvs-finetune" and (p / "metrics.jsonl").exists()]
-    if not ft:
+    if (made := _figure(runs, "lvs-finetune")) is None:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    ft, fig, ax = made
     tests: dict[str, list[tuple[int, float]]] = {}
     for _, r in evals:
         for s in r["methods"].values():
             p = Path(s.get("method", "").split("@")[0])
             if p.parent.name == "evals" and "@" not in s.get("method", ""):
                 tests.setdefault(str(p.parent.parent.resolve()), []).append((int(p.name.split("-")[-1]), s["success_rate"]))
-    fig, ax = plt.subplots(figsize=(7.5, 4))
     groups: list[str] = []  # runs that differ only in seed share a colour (and one legend entry)
     for p, c in ft:
         g = seed_group(p.name)
@@ -46,6 +41,19 @@ def curves_plot(runs: list[tuple[Path, dict]], evals: list[tuple[Path, dict]], o
     return _save(fig, ax, "DQN updates", "success [%]", "lower left", out / "assets" / "finetune-curves.png")
 
 
+def _figure(runs: list[tuple[Path, dict]], kind: str):
+    """``(runs of kind with a metrics.jsonl, fig, ax)``, or None when there is none."""
+    chosen = [(p, c) for p, c in runs if c["kind"] == kind and (p / "metrics.jsonl").exists()]
+    if not chosen:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return (chosen, *plt.subplots(figsize=(7.5, 4)))
+
+
 def _save(fig, ax, xlabel: str, ylabel: str, legend: str, dst: Path) -> Path:
     import matplotlib.pyplot as plt
 
@@ -62,48 +70,31 @@ def _save(fig, ax, xlabel: str, ylabel: str, legend: str, dst: Path) -> Path:
 
 def pretrain_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
     """Training-batch and val accuracy of every pretrain run against optimizer steps."""
-    from train.rundir import read_metrics
-
-    pre = [(p, c) for p, c in runs if c["kind"] == "lvs-pretrain" and (p / "metrics.jsonl").exists()]
-    if not pre:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    for i, (p, _) in enumerate(pre):
-        m, col = read_metrics(p), f"C{i % 10}"
-        tr = [x for x in m if "train_batch_accuracy" in x]
-        va = [x for x in m if "val_accuracy" in x]
-        ax.plot([x["step"] for x in tr], [100 * x["train_batch_accuracy"] for x in tr], "-", color=col, alpha=0.35, lw=1)
-        ax.plot([x["step"] for x in va], [100 * x["val_accuracy"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val")
-    return _save(fig, ax, "optimizer steps", "action accuracy [%] (faint: training batches)", "lower right",
-                 out / "assets" / "pretrain-curves.png")
+    return _step_curves(runs, "lvs-pretrain", "train_batch_accuracy", [("val_accuracy", "o-", "val")], 100,
+                        "action accuracy [%] (faint: training batches)", "lower right", out / "assets" / "pretrain-curves.png")
 
 
 def corr_plot(runs: list[tuple[Path, dict]], out: Path) -> Path | None:
     """End-point error of every correspondence estimator run against optimizer steps: on training
     batches, and per pixel and 16x16-pooled on its val pairs."""
+    return _step_curves(runs, "lvs-corr", "epe", [("val_epe_px", "o-", "val EPE"), ("val_pooled16_epe_px", "s--", "val 16x16 pooled")],
+                        1, "end-point error [px] (faint: training batches)", "upper right", out / "assets" / "corr-curves.png")
+
+
+def _step_curves(runs, kind: str, train_key: str, val_keys: list[tuple[str, str, str]], scale: float, ylabel: str,
+                 legend: str, dst: Path) -> Path | None:
+    """One colour per run of ``kind``: ``train_key`` on training batches (faint) and each of
+    ``val_keys`` (key, line style, label) on its val data, times ``scale``, against optimizer steps."""
     from train.rundir import read_metrics
 
-    corr = [(p, c) for p, c in runs if c["kind"] == "lvs-corr" and (p / "metrics.jsonl").exists()]
-    if not corr:
+    if (made := _figure(runs, kind)) is None:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 4))
-    for i, (p, _) in enumerate(corr):
+    chosen, fig, ax = made
+    for i, (p, _) in enumerate(chosen):
         m, col = read_metrics(p), f"C{i % 10}"
-        tr = [x for x in m if "epe" in x]
-        va = [x for x in m if "val_pooled16_epe_px" in x]
-        ax.plot([x["step"] for x in tr], [x["epe"] for x in tr], "-", color=col, alpha=0.35, lw=1)
-        ax.plot([x["step"] for x in va], [x["val_epe_px"] for x in va], "o-", color=col, ms=3, label=f"{p.name}: val EPE")
-        ax.plot([x["step"] for x in va], [x["val_pooled16_epe_px"] for x in va], "s--", color=col, ms=3,
-                label=f"{p.name}: val 16x16 pooled")
-    return _save(fig, ax, "optimizer steps", "end-point error [px] (faint: training batches)", "upper right",
-                 out / "assets" / "corr-curves.png")
+        tr = [x for x in m if train_key in x]
+        ax.plot([x["step"] for x in tr], [scale * x[train_key] for x in tr], "-", color=col, alpha=0.35, lw=1)
+        for key, style, label in val_keys:
+            va = [x for x in m if key in x]
+            ax.plot([x["step"] for x in va], [scale * x[key] for x in va], style, color=col, ms=3, label=f"{p.name}: {label}")
+    return _save(fig, ax, "optimizer steps", ylabel, legend, dst)

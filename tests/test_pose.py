@@ -187,6 +187,20 @@ def test_a_shipped_pose_run_finds_its_estimator_beside_it(pose_run, tmp_path):
         make_controller(str(models / "pose"), 128)
 
 
+def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> None:
+    """A small CLI run with ``--pose-inputs inputs`` through one DAgger round: its pairs, cached under
+    their own name, and its visited states have ``channels`` input channels."""
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / inputs
+    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", inputs, *SMALL)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((run / "config.json").read_text())["model"]["inputs"] == inputs
+    assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == channels
+    cached = list((tmp_path / "cache" / "pose-pairs").glob("*.npz"))
+    assert cached and all(p.name.endswith(f"-{inputs}.npz") for p in cached)
+    assert all(np.load(p)["x"].shape[1] == channels for p in cached)
+
+
 def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(tmp_path, monkeypatch):
     import torch
 
@@ -210,13 +224,7 @@ def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(t
     assert kept.any() and torch.allclose(x[0][kept], x[3][kept], atol=1 / 32)
     xm, _ = mirrored(x[None], targets(np.zeros((1, 3))))
     assert torch.equal(xm[0, 3], -x[3].flip(-1)) and torch.equal(xm[0, 0], -x[0].flip(-1)) and torch.equal(xm[0, 5], x[5].flip(-1))
-    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
-    run = tmp_path / "native"
-    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", "native", *SMALL)
-    assert r.returncode == 0, r.stderr
-    assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "native"
-    assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 7
-    assert all(p.name.endswith("-native.npz") for p in (tmp_path / "cache" / "pose-pairs").glob("*.npz"))
+    trains_through_dagger(tmp_path, monkeypatch, "native", 7)
 
 
 def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path, monkeypatch):
@@ -241,12 +249,7 @@ def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path
     rc = recoloured(xb, np.array([[2, 0, 1], [0, 1, 2]]))
     assert torch.equal(rc[0, :3], x[:3]) and torch.equal(rc[0, 3], x[5]) and torch.equal(rc[0, 6], x[8]) and torch.equal(rc[0, 7], x[6])
     assert torch.equal(rc[1], xm[0]) and torch.equal(recoloured(xb[:, :3], np.zeros((2, 3), int)), xb[:, :3])  # map inputs pass
-    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
-    run = tmp_path / "rgb"
-    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", "rgb", *SMALL)
-    assert r.returncode == 0, r.stderr
-    assert json.loads((run / "config.json").read_text())["model"]["inputs"] == "rgb"
-    assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == 9
+    trains_through_dagger(tmp_path, monkeypatch, "rgb", 9)
 
 
 def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
