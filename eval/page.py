@@ -6,6 +6,8 @@ pictures and videos copied under ``OUT/assets/``:
 - for every evaluation folder, its table with the paper's numbers beside ours (``eval.suites``),
   methods that differ only in their training ``--seed`` grouped into one row: the mean success, the
   spread across seeds and each seed's rate with its 95% Wilson interval; then its plots and videos;
+  first, where some method's seeds were scored in different folders on the same episodes, one table
+  of every scored method with those seeds grouped (:func:`across`);
 - the training runs (pretrain, finetune, pose regressor and correspondence estimator runs): what
   chose their checkpoints (the ``--val`` split) and their learning curves,
   with the test success of the evaluated snapshots (``evals/update-N/``) where an evaluation holds them.
@@ -21,14 +23,11 @@ from __future__ import annotations
 import html
 import json
 import os
-import re
 import shutil
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from eval.pageplots import corr_plot, curves_plot, pretrain_plot
+from eval.seeds import Group, across, aggregate, group, read_json
 from lvs.errors import UserError
 from lvs.metrics import chosen_success
 
@@ -36,16 +35,6 @@ RUN_KINDS = ("lvs-pretrain", "lvs-finetune", "lvs-pose", "lvs-corr")
 SUITE_TITLES = {"table1": "Table I: perception inputs", "table2": "Table II: rewards and distances",
                 "table3": "Table III: IBVS variants by scene family", "noise": "Noise figure: offset noise and coverage",
                 "detector": "Object goals from an imperfect detector", "corr": "Correspondence from RGB alone (against the GT map)"}
-
-
-@dataclass
-class Group:
-    """The rows of one evaluation that are one method up to the training seed."""
-
-    label: str
-    method: str  # the first seed's method string
-    seeds: list = field(default_factory=list)
-    summaries: list = field(default_factory=list)
 
 
 def classify(paths: list[Path]) -> tuple[list, list, list]:
@@ -58,7 +47,7 @@ def classify(paths: list[Path]) -> tuple[list, list, list]:
                 evals.append((p, json.loads((p / "results.json").read_text())))
             except ValueError:
                 raise UserError(f"{p}/results.json is not valid JSON; rerun `lvs eval --out {p} --overwrite`") from None
-        elif (cfg := _read(p / "config.json")).get("kind") in RUN_KINDS:
+        elif (cfg := read_json(p / "config.json")).get("kind") in RUN_KINDS:
             runs.append((p, cfg))
         else:
             raise UserError(f"{p} is neither a run folder (config.json of lvs pretrain/finetune, a pose regressor or a correspondence estimator) nor an `lvs eval` "
@@ -78,69 +67,12 @@ def _scored(results: dict) -> bool:
     return results.get("split", "test") == "test"
 
 
-def _read(p: Path) -> dict:
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return {}
-
-
-def method_key(method: str) -> tuple[str, str, int | None]:
-    """(group key, label, seed) of a method string: a run's identity without its seed, the part of the
-    run it names (``best``, ``evals/update-N``) and its ``@`` options; other methods are their own key."""
-    path, *opts = method.split("@")
-    cfg = _read(Path(path) / "config.json")
-    if "identity" not in cfg:
-        return method, method, None
-    p = Path(path)
-    part = "best" if p.name == "best" else f"evals/{p.name}" if p.parent.name == "evals" else ""
-    root = p.parent.parent if part.startswith("evals") else p.parent if part else p
-    label = re.sub(r"[-_]?s(eed)?\d+$", "", root.name) + (f"/{part}" if part else "") + "".join(f"@{o}" for o in opts)
-    key = json.dumps([cfg.get("kind"), _seedless(p), part, opts], sort_keys=True)
-    return key, label, cfg["identity"].get("seed")
-
-
-def _seedless(run: Path):
-    """A run's identity without its seed and with its init run's the same way (a finetune of each
-    seed's own pretrain run is the same up to seeds), None values left out; its path if it has none."""
-    ident = _without_none(_read(run / "config.json").get("identity") or {})
-    if not ident:
-        return str(run)
-    ident.pop("seed", None)
-    if ident.get("init"):
-        ident["init"] = _seedless(Path(ident["init"]))
-    return ident
-
-
-def _without_none(d: dict) -> dict:
-    """``d`` without its None values, nested dicts too: a field added later with default None (as
-    ``model.corr``) is absent from older runs' identities and must not split their seeds apart."""
-    return {k: _without_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
-
-
-def group(results: dict) -> list[Group]:
-    out: dict[str, Group] = {}
-    for name, s in results["methods"].items():
-        key, label, seed = method_key(s.get("method", name))
-        g = out.setdefault(key, Group(label, s.get("method", name)))
-        g.seeds.append(seed)
-        g.summaries.append(s)
-    return list(out.values())
-
-
-def aggregate(g: Group, key: str = "success_rate") -> dict:
-    v = np.array([s[key] for s in g.summaries], float)
-    ok = v[np.isfinite(v)] if np.isfinite(v).any() else np.array([np.nan])
-    return {"mean": float(ok.mean()), "sd": float(ok.std(ddof=1)) if ok.size > 1 else 0.0,
-            "min": float(ok.min()), "max": float(ok.max()), "n": int(len(v))}
-
-
 def val_of(cfg: dict) -> tuple[str, str] | None:
     """(name, split) of the dataset that chose a run's checkpoints, or None (no --val)."""
     val = cfg.get("identity", {}).get("val")
     if not val:
         return None
-    split = cfg.get("val_split") or _read(Path(val) / "meta" / "lvs.json").get("split", "unknown")
+    split = cfg.get("val_split") or read_json(Path(val) / "meta" / "lvs.json").get("split", "unknown")
     return Path(val).name, split
 
 
@@ -245,6 +177,11 @@ def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen
                             + (f"CHOSEN ON TEST: {', '.join(on_test)} - those figures are optimistic. " if on_test else "")
                             + "Intervals are 95% Wilson intervals of each seed's success; the spread is the sample "
                             "standard deviation across training seeds."))
+        if (merged := across(scored)) is not None:
+            blocks.append(("h2", "Every scored method, seeds grouped across the evaluations"))
+            blocks.append(("p", "Some methods' seeds were scored in different evaluation folders on the same test episodes; "
+                                "here they are one row each. The folders' own tables follow."))
+            blocks.append(("table", eval_table(merged)))
     for i, (p, r) in enumerate(scored + chosen):
         if i == len(scored):
             blocks.append(("h2", "Choices made on val (not scores)"))

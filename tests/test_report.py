@@ -111,7 +111,7 @@ def test_seeds_group_across_a_field_added_later_with_default_none(tmp_path):
     differ only in seed: the page groups them into one row."""
     import json
 
-    from eval.page import method_key
+    from eval.seeds import method_key
 
     model = {"name": "lvs", "resolution": 128, "num_actions": 7}
     for seed, extra in ((0, {}), (1, {"corr": None})):
@@ -125,3 +125,26 @@ def test_seeds_group_across_a_field_added_later_with_default_none(tmp_path):
     (tmp_path / "pretrain-lvs-s1" / "config.json").write_text(json.dumps(
         {"kind": "lvs-pretrain", "identity": {"dataset": "/d/other", "model": model, "seed": 1, "val": "/d/val"}}))
     assert method_key(str(tmp_path / "pretrain-lvs-s1"))[0] != k0  # another dataset: another row
+
+
+def test_seeds_scored_in_different_folders_are_one_row_across_them(report_inputs, tiny_datasets, tmp_path):
+    """Each seed evaluated on its own: each folder's table has one seed, and one table above them
+    groups the two, with each seed's rate as its own folder scored it."""
+    root, runs, _ = report_inputs
+    _, test = tiny_datasets
+    evs = [tmp_path / f"ev-s{k}" for k in (0, 1)]
+    for ev, run in zip(evs, runs):
+        assert _lvs("eval", "--dataset", test, "--out", ev, "--method", run, "--method", "oracle").returncode == 0
+    r = _lvs("report", "page", *evs, "--out", tmp_path / "page")
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (tmp_path / "page" / "README.md").read_text()
+    head, folders = md.split("## Evaluation (ev-s0)")
+    assert "seeds grouped across the evaluations" in head
+    row = next(line for line in head.splitlines() if line.startswith("| lvs |"))
+    rates = [next(m["success_rate"] for m in json.loads((ev / "results.json").read_text())["methods"].values()
+                  if m["method"] == str(run)) for ev, run in zip(evs, runs)]
+    assert "| 2 |" in row and all(f"s{k}: {100 * v:.1f} [" in row for k, v in enumerate(rates)), row
+    assert sum(line.startswith("| oracle |") for line in head.splitlines()) == 1  # one method in both folders: one row
+    assert all(line.split("|")[2].strip() == "1" for line in folders.splitlines() if line.startswith("| lvs |"))
+    r = _lvs("report", "page", evs[0], "--out", tmp_path / "one")  # nothing to group across: no such table
+    assert r.returncode == 0 and "grouped across" not in (tmp_path / "one" / "README.md").read_text()
