@@ -253,7 +253,8 @@ def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path
 
 
 def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
-    """On the shipped regressor (a tiny one collides): the filter moves exactly as the env moves the robot."""
+    """On the shipped regressor (a tiny one collides at once): after every executed step the filter's odometry is exactly
+    the env's motion of the robot."""
     from eval.methods import make_controller
     from lvs.env import ServoNavEnv
     from lvs.episodes import Episode
@@ -267,15 +268,20 @@ def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
         goal = step_pose(goal, a)
     ctrl = make_controller("models/pose-128@odo8", 128)
     assert ctrl.filter.kappa == pytest.approx(1 / math.radians(8) ** 2)
-    reads = []
-    rec = run_episode(env, ctrl, Episode("textured_0000", start, goal), on_step=lambda *a: reads.append(a[-1].last_pose))
-    x, y, th = env.pose
+    seen = []  # after each step: the filter's odometry pose, the env's pose, whether the step collided
+
+    def hook(obs, info, action, reward, term, trunc, ninfo, c):
+        seen.append((c.filter.pose, ninfo["pose"], bool(ninfo["collision"]), c.last_pose))
+
+    rec = run_episode(env, ctrl, Episode("textured_0000", start, goal), on_step=hook)
     env.close()
-    assert not rec.collision and ctrl.filter.updates == rec.steps == len(reads) > 1
-    dx, dy, c, s = x - start[0], y - start[1], math.cos(start[2]), math.sin(start[2])
-    fx, fy, fth = ctrl.filter.pose  # the odometry frame is the start pose
-    assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
-    assert abs(wrap(fth - (th - start[2]))) < 1e-6
+    moved = [(f, p) for f, p, hit, _ in seen if not hit]  # a colliding step is not executed: its odometry is not the env's
+    assert ctrl.filter.updates == rec.steps == len(seen) and len(moved) > 1 and all(r is not None for *_, r in seen)
+    c, s = math.cos(start[2]), math.sin(start[2])
+    for (fx, fy, fth), (x, y, th) in moved:  # the odometry frame is the start pose
+        dx, dy = x - start[0], y - start[1]
+        assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
+        assert abs(wrap(fth - (th - start[2]))) < 1e-6
     ctrl.reset(None)
     assert ctrl.filter.updates == 0
     with pytest.raises(UserError, match="sigma must be positive"):

@@ -62,8 +62,8 @@ def demo(
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
                                        f"{ft_dir}/best", f"{ft_dir}@corr:{corr}",
-                                       f"pbvs-corr:{corr}-ft@kbeta-0.1@thr0.5",  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
-                                       str(corr.parent / "pose-128")],  # the learned pose regressor on corr-128-ft's map (lvs pretrain --model pose, seed 0; README)
+                                       f"pbvs-corr:{corr}-ft2@kbeta-0.1@thr0.5",  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
+                                       str(corr.parent / "pose-128")],  # the learned pose regressor on corr-128-ft2's map (lvs pretrain --model pose, seed 2; README)
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
