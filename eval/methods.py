@@ -134,7 +134,7 @@ def make_pose(method: str, resolution: int):
         kw["k_beta" if m.group(1) == "kbeta" else "max_turn"] = float(m.group(2)) if m.group(1) == "kbeta" else math.radians(float(m.group(2)))
     if not 0 < kw.get("max_turn", 0.1) <= math.pi / 4:
         raise UserError(f"@turn out of range in {method!r}: need 0 < @turn <= 45")
-    ctrl = PoseController.from_run(Path(path), **kw)
+    ctrl = PoseController.from_run([Path(r) for r in path.split("+")], **kw)
     if ctrl.resolution != resolution:
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
@@ -144,6 +144,19 @@ def make_pose(method: str, resolution: int):
 
         ctrl.filter = GoalFilter(odo)
     return ctrl
+
+
+def make_pose_ensemble(method: str, resolution: int):
+    """``RUN+RUN[+RUN…][@opts]``: pose regressors read as one (their outputs averaged,
+    ``train.pose.ensemble``), on the estimator they share; the options are ``make_pose``'s."""
+    from train.pose import is_pose_run
+
+    for r in method.split("@")[0].split("+"):
+        if not Path(r).exists():
+            raise UserError(f"{r} in {method!r} does not exist; an ensemble joins existing pose run folders with +")
+        if not is_pose_run(Path(r)):
+            raise UserError(f"{r} in {method!r} is not a pose run (`lvs pretrain --model pose`); only pose regressors join with +")
+    return make_pose(method, resolution)
 
 
 def detector_of(method: str) -> tuple[str, tuple[float, float]]:
@@ -166,7 +179,39 @@ def detector_suffix(det: tuple[float, float]) -> str:
     return (f"@box{det[0]:g}" if det[0] else "") + (f"@part{det[1]:g}" if det[1] else "")
 
 
+def safety_of(method: str) -> tuple[str, str | None, float]:
+    """``METHOD@safe:RUN[@clearD]`` -> (METHOD, RUN, D): the clearance run that guards the servo
+    (``train.clearance.SafeController``) and the free distance it keeps, 0.2 m by default."""
+    keep, run, clear = [], None, None
+    for i, part in enumerate(method.split("@")):
+        if i and part.startswith("safe:"):
+            run = part[5:]
+        elif i and (m := re.fullmatch(r"clear(\d+\.?\d*|\.\d+)", part)):
+            clear = float(m.group(1))
+        else:
+            keep.append(part)
+    if clear is not None and run is None:
+        raise UserError(f"@clear in {method!r} sets the free distance @safe:RUN keeps; add @safe:RUN (an `lvs pretrain --model clearance` run)")
+    if run is not None and not run:
+        raise UserError(f"@safe: in {method!r} needs a clearance run folder, e.g. @safe:models/clearance-128")
+    return "@".join(keep), run, 0.2 if clear is None else clear
+
+
 def make_controller(method: str, resolution: int, seed: int = 0):
+    base, safe, clear = safety_of(method)
+    if safe is None:
+        return _make_controller(method, resolution, seed)
+    from train.clearance import SafeController, load
+
+    net = load(Path(safe))
+    if net.cfg.resolution != resolution:
+        raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the test dataset is "
+                        f"{resolution}x{resolution}; train a clearance run at that resolution")
+    inner = _make_controller(base, resolution, seed)
+    return SafeController(inner, net, clear, name=f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else ""))
+
+
+def _make_controller(method: str, resolution: int, seed: int = 0):
     if method == "oracle":
         return Oracle()
     if method.startswith("ibvs"):
@@ -174,12 +219,14 @@ def make_controller(method: str, resolution: int, seed: int = 0):
     if method.startswith("pbvs") and not Path(method.split("@")[0]).exists():
         return make_pbvs(method, seed)
     path, *opts = method.split("@")
-    if not Path(path).exists():
+    if not Path(path).exists() and "+" not in path:
         raise UserError(f"unknown method {method!r}: not oracle, an IBVS or PBVS variant, or an existing run directory (see lvs eval --help)")
     from train.pose import is_pose_run
 
     if is_pose_run(Path(path)):
         return make_pose(method, resolution)
+    if "+" in path:
+        return make_pose_ensemble(method, resolution)
     from lvs.sources import CorrespondenceSource
     from train.policy import PolicyController
 

@@ -187,6 +187,39 @@ def test_a_shipped_pose_run_finds_its_estimator_beside_it(pose_run, tmp_path):
         make_controller(str(models / "pose"), 128)
 
 
+def test_pose_runs_joined_with_plus_read_as_one_averaged_regressor(pose_run, tmp_path):
+    import shutil
+
+    import torch
+
+    from eval.methods import make_controller
+    from train.pose import load_pose
+
+    a, b = pose_run / "rounds" / "r0", tmp_path / "b"
+    shutil.copytree(a, b)
+    net_b = load_pose(b)
+    with torch.no_grad():
+        for w in net_b.parameters():
+            w.add_(0.05 * torch.randn_like(w))  # another member: other weights, the same estimator and inputs
+    from safetensors.torch import save_file
+
+    save_file(net_b.state_dict(), str(b / "model.safetensors"))
+    ctrl = make_controller(f"{a}+{b}@kbeta-0.1", 128)
+    assert ctrl.name == "pose-r0+b@kbeta-0.1" and math.isclose(ctrl.k_beta, -0.1) and len(ctrl.net.members) == 2
+    x = torch.randn(3, 3, 32, 32)
+    with torch.no_grad():
+        assert torch.allclose(ctrl.net(x), (load_pose(a)(x) + net_b(x)) / 2, atol=1e-6)
+    c = tmp_path / "c"
+    shutil.copytree(a, c)
+    cfg = json.loads((c / "config.json").read_text())
+    cfg["model"]["corr"] = "models/corr-128-ft2"  # another estimator's maps
+    (c / "config.json").write_text(json.dumps(cfg))
+    for method, msg in ((f"{a}+{c}", "must read the same estimator's maps"), (f"{a}+{tmp_path / 'none'}", "does not exist"),
+                        (f"{a}+{CORR}", "is not a pose run")):
+        with pytest.raises(UserError, match=msg):
+            make_controller(method, 128)
+
+
 def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> None:
     """A small CLI run with ``--pose-inputs inputs`` through one DAgger round: its pairs, cached under
     their own name, and its visited states have ``channels`` input channels."""

@@ -20,7 +20,7 @@ ONLINE_MODELS = ("lvs", "siamese", "inverse-dynamics")
 @dataclass
 class ModelConfig:
     name: str = "lvs"
-    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese, locomotion; or corr (the correspondence estimator), pose (a pose regressor on an estimator's maps, for --corr)."""
+    """Model: lvs (the paper's perception module on the correspondence map), inverse-dynamics, siamese, locomotion; or corr (the correspondence estimator), pose (a pose regressor on an estimator's maps, for --corr), clearance (the free distance ahead of each action from the current RGB image: a safety layer for any servo, @safe:RUN)."""
     resolution: int = 128
     """Input image size in pixels (64, 128 or 256); set from the training dataset."""
     use_valid_mask: bool = True

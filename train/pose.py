@@ -224,6 +224,24 @@ def load_pose(run: Path, device: str = "cpu"):
     return net.to(device).eval()
 
 
+def ensemble(nets):
+    """Several regressors read as one: their ``(N, 5)`` outputs averaged (for the angles, the mean of
+    their sin / cos, i.e. the circular mean). ``cfg`` is the first member's; every member must read
+    the same input (``PoseController.from_run`` checks)."""
+    from torch import nn
+
+    class PoseEnsemble(nn.Module):
+        def __init__(self, nets):
+            super().__init__()
+            self.members = nn.ModuleList(nets)
+            self.cfg = nets[0].cfg
+
+        def forward(self, x):
+            return sum(m(x) for m in self.members) / len(self.members)
+
+    return PoseEnsemble(list(nets)).eval()
+
+
 class PoseController:
     """The regressor's pose -> the unicycle law's heading change -> the nearest of the 7 actions
     (PBVS's execution; it never stops: success ends the episode). ``explain()`` gives the actions'
@@ -242,18 +260,28 @@ class PoseController:
         self._cmap = None
 
     @classmethod
-    def from_run(cls, run: Path, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
+    def from_run(cls, run: Path | list, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
         """The regressor of a run folder with its estimator: ``corr`` as recorded, relative to the
-        working directory or else to the run folder (a shipped ``models/`` pair)."""
+        working directory or else to the run folder (a shipped ``models/`` pair). A list of run
+        folders is an ensemble (:func:`ensemble`); its members must read the same estimator's maps
+        (the same weights) in the same way."""
         from lvs.corrnet import Estimator
+        from train.posedata import estimator_key
 
-        run = Path(run)
-        net = load_pose(run, device)
-        corr = Path(net.cfg.corr)
-        if not corr.is_absolute() and not corr.exists() and (run / corr).exists():
-            corr = run / corr
-        est = Estimator(corr, net.cfg.resolution, device, what=f"the estimator of pose run {run}")
-        return cls(net, est, k_beta=k_beta, max_turn=max_turn, name=run.name if run.parent.name != "rounds" else f"{run.parent.parent.name}-{run.name}")
+        runs = [Path(r) for r in (run if isinstance(run, (list, tuple)) else [run])]
+        nets, corrs = [], []
+        for r in runs:
+            nets.append(load_pose(r, device))
+            corr = Path(nets[-1].cfg.corr)
+            corrs.append(r / corr if not corr.is_absolute() and not corr.exists() and (r / corr).exists() else corr)
+        for r, n, c in zip(runs[1:], nets[1:], corrs[1:]):
+            if (n.cfg.inputs, n.cfg.resolution) != (nets[0].cfg.inputs, nets[0].cfg.resolution) or estimator_key(c) != estimator_key(corrs[0]):
+                raise UserError(f"the pose ensemble's members must read the same estimator's maps in the same way: {r} reads "
+                                f"{c} ({n.cfg.inputs}, {n.cfg.resolution}px), {runs[0]} reads {corrs[0]} "
+                                f"({nets[0].cfg.inputs}, {nets[0].cfg.resolution}px); join runs trained with the same --corr and --pose-inputs")
+        est = Estimator(corrs[0], nets[0].cfg.resolution, device, what=f"the estimator of pose run {runs[0]}")
+        names = [r.name if r.parent.name != "rounds" else f"{r.parent.parent.name}-{r.name}" for r in runs]
+        return cls(nets[0] if len(nets) == 1 else ensemble(nets), est, k_beta=k_beta, max_turn=max_turn, name="+".join(names))
 
     @property
     def resolution(self) -> int:

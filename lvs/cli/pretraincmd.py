@@ -12,6 +12,7 @@ from lvs.corrnet import CorrConfig as CM
 from lvs.errors import UserError
 from train.configs import ModelConfig as M
 from train.configs import PretrainConfig as P
+from train.clearance import ClearanceConfig as CL
 from train.configs import doc
 from train.corrtrain import CorrTrainConfig as C
 from train.jointtrain import JointConfig as J
@@ -57,8 +58,10 @@ def pretrain(
     dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
     pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
     pose_inputs: Annotated[str, typer.Option(help="--model pose: " + doc(PM, "inputs"))] = PM.inputs,
+    frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "frames"))] = CL.frames,
+    val_frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "val_frames"))] = CL.val_frames,
 ) -> None:
-    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN). Rerun the same command to resume after an interruption."""
+    """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN); or, with --model clearance, the free distance ahead along each action's heading from the current RGB image, on exact labels at random poses of the train scenes (train/clearance.py; a safety layer for any servo: lvs eval --method METHOD@safe:RUN). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
     if model == "pose":
         if corr is None:
@@ -83,6 +86,20 @@ def pretrain(
                                    dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
                                    round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
                                    checkpoint_every=pick(checkpoint_every, PT.checkpoint_every)))))
+        return
+    if model == "clearance":
+        given = [f"--{n}" for n, v, d in (("dataset", dataset, None), ("val", val, None), ("corr", corr, None), ("init", init, None),
+                                           ("tune-corr", tune_corr, False), ("extra-dataset", extra_dataset or None, None),
+                                           ("lr-schedule", lr_schedule, P.lr_schedule), ("augment", augment, P.augment),
+                                           ("checkpoint-every", checkpoint_every, None)) if v != d]
+        if given:
+            raise UserError(f"--model clearance renders its own frames of the train and val scenes and has its own schedule "
+                            f"(--frames, --val-frames, --steps, --lr); drop {', '.join(given)}")
+        from train.clearance import run as run_clearance
+
+        typer.echo(str(run_clearance(CL(out=out or CL.out, frames=frames, val_frames=val_frames, steps=pick(steps, CL.steps),
+                                        batch_size=pick(batch_size, CL.batch_size), lr=pick(lr, CL.lr), seed=seed, device=device,
+                                        eval_every=pick(eval_every, CL.eval_every)))))
         return
     if dataset is None:
         raise UserError(f"--model {model} trains on a dataset; give --dataset DIR (an `lvs datagen --split train` output)")

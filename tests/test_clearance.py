@@ -1,0 +1,133 @@
+"""The learned clearance check (``lvs pretrain --model clearance``) and its safety layer
+(``METHOD@safe:RUN``): real renders of the train and val scenes, real training at small sizes."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lvs.errors import UserError
+
+SMALL = ("--model", "clearance", "--frames", 40, "--val-frames", 12, "--steps", 6, "--eval-every", 3, "--batch-size", 8)
+
+
+def cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, env=env)
+
+
+@pytest.fixture(scope="module")
+def clearance_run(tmp_path_factory):
+    import os
+
+    root = tmp_path_factory.mktemp("clear")
+    env = {**os.environ, "LVS_CACHE": str(root / "cache")}
+    r = cli("pretrain", "--out", root / "run", *SMALL, env=env)
+    assert r.returncode == 0, r.stderr
+    return root / "run", env
+
+
+def test_labels_are_the_free_distance_along_each_heading():
+    from lvs.geometry import HEADING_OFFSETS
+    from lvs.scenes import ROBOT_RADIUS, default_scene_ids, load_scene
+    from train.clearance import REACH, free_distances
+
+    scene = load_scene(default_scene_ids("train")[0])
+    pose = scene.sample_free_pose(np.random.default_rng(0), clearance=ROBOT_RADIUS + 0.01)
+    free = free_distances(scene, pose)
+    assert free.shape == (7,) and ((0 <= free) & (free <= REACH)).all()
+    for k, o in enumerate(HEADING_OFFSETS):
+        d = float(free[k])
+        c, s = math.cos(pose[2] + o), math.sin(pose[2] + o)
+        assert not scene.collides(pose[0] + d * c, pose[1] + d * s)  # free up to the label
+        if d < REACH:
+            assert scene.collides(pose[0] + (d + 0.05) * c, pose[1] + (d + 0.05) * s)  # and blocked just past it
+
+
+def test_frames_are_deterministic_by_seed(tmp_path, monkeypatch):
+    from train.clearance import SIDE, frames
+
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "a"))
+    a = np.load(frames("train", 5, 3, 128))
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "b"))
+    b = np.load(frames("train", 5, 3, 128))
+    c = np.load(frames("train", 5, 4, 128))
+    assert a["rgb"].shape == (5, SIDE, SIDE, 3) and a["rgb"].dtype == np.uint8 and a["free"].shape == (5, 7)
+    assert np.array_equal(a["rgb"], b["rgb"]) and np.array_equal(a["free"], b["free"]) and not np.array_equal(a["free"], c["free"])
+
+
+def test_a_run_chooses_on_val_and_resumes_exactly(clearance_run):
+    import shutil
+
+    from safetensors.torch import load_file
+
+    run, env = clearance_run
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["kind"] == "lvs-clearance" and cfg["val_split"] == "val" and cfg["best"]["step"] in (3, 6)
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "val_mae_m" in r] == [3, 6]
+    last = load_file(str(run / "checkpoints" / "step-0000006" / "model.safetensors"))
+    shutil.rmtree(run / "checkpoints" / "step-0000006")  # killed after step 3's checkpoint
+    r = cli("pretrain", "--out", run, *SMALL, env=env)
+    assert r.returncode == 0, r.stderr
+    again = load_file(str(run / "checkpoints" / "step-0000006" / "model.safetensors"))
+    assert all(np.array_equal(last[k].numpy(), again[k].numpy()) for k in last)
+    assert [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines() if "val_mae_m" in x] == [3, 6]
+
+
+def test_the_safety_layer_keeps_clear_actions_and_replaces_blocked_ones(clearance_run):
+    import torch
+
+    from train.clearance import SafeController, load
+
+    net = load(clearance_run[0])
+    with torch.no_grad():  # a net whose reading is known: the head's last layer reads only its bias
+        net.head[-1].weight.zero_()
+        net.head[-1].bias.copy_(torch.logit(torch.tensor([0.9, 0.9, 0.05, 0.05, 0.05, 0.9, 0.9])))
+
+    class Fixed:
+        name, resolution, filter = "fixed", 128, None
+
+        def __init__(self, a):
+            self.a = a
+
+        def reset(self, episode):
+            pass
+
+        def act(self, obs, info):
+            return self.a
+
+    obs = {"rgb": np.zeros((128, 128, 3), np.uint8)}
+    assert SafeController(Fixed(6), net).act(obs, {}) == 6  # 0.9 m free: kept
+    assert SafeController(Fixed(4), net).act(obs, {}) == 5  # blocked: the nearest clear heading
+    assert SafeController(Fixed(3), net).act(obs, {}) == 1  # straight ahead blocked: the nearer of the two (the right on a tie)
+    assert SafeController(Fixed(3), net, clear=0.95).act(obs, {}) == 0  # nothing has 0.95 m: the roomiest
+    assert SafeController(Fixed(3), net).resolution == 128
+
+
+def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_path):
+    from datagen.generate import DatagenConfig, run
+
+    from eval.methods import make_controller
+
+    clr, _ = clearance_run
+    val = run(DatagenConfig(out=tmp_path / "val", split="val", episodes=2, seed=1, resolution=128, shard_size=2))
+    r = cli("eval", "--dataset", val, "--out", tmp_path / "ev", "--method", f"oracle@safe:{clr}@clear0.1", "--method", "models/pose-128"
+            f"@safe:{clr}")
+    assert r.returncode == 0, r.stderr
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert list(res["methods"]) == [f"oracle@safe:{clr}@clear0.1", f"models/pose-128@safe:{clr}"]
+    assert all(m["episodes"] == 2 for m in res["methods"].values())
+    for method, msg in ((f"oracle@safe:{tmp_path / 'none'}", "does not exist"), ("oracle@safe:models/pose-128", "not a trained clearance run"),
+                        ("oracle@clear0.2", "add @safe:RUN"),
+                        (f"models/pose-128@odo@safe:{clr}", "drop one of them"), (f"oracle@safe:{clr}", None)):
+        if msg is None:
+            assert make_controller(method, 128).name == f"oracle@safe:{clr.name}"
+            continue
+        with pytest.raises(UserError, match=msg):
+            make_controller(method, 128)
+    r = cli("pretrain", "--model", "clearance", "--dataset", val, "--out", tmp_path / "bad")
+    assert r.returncode == 2 and "drop --dataset" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
