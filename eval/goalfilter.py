@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from lvs.geometry import move_pose
+from lvs.geometry import move_pose, wrap
 
 SIGMA_DEG, OUTLIER, RADIUS, CELL, BINS, WINDOW_DEG = 6.0, 0.5, 6.0, 0.05, 360, 10.0
 
@@ -112,3 +112,48 @@ class GoalFilter:
         i = int(np.argmax(self.log_pos))
         return float(self.gx[i]), float(self.gy[i])
 
+
+
+class GoalMemory:
+    """Dead reckoning for the last metre (``RUN@commitR`` of a pose regressor): near the goal a
+    single view says little about where the goal is (the baseline is small against the scene's
+    depth), and the regressor, read there, mostly says "ahead" while the robot passes by it
+    (README, session 33). Each reading with a predicted distance ``rho`` of at least ``commit`` m
+    places the goal in the odometry frame (the current pose, then ``rho`` along ``alpha``); below
+    it, the robot steers toward the mean of the last ``k`` such placements instead of the reading
+    (the first reading is placed whatever its distance)."""
+
+    uses_rho = True  # PoseController passes the regressor's distance to update()
+
+    def __init__(self, commit: float, k: int = 3):
+        if not (commit > 0 and k >= 1):
+            raise ValueError(f"GoalMemory needs commit > 0 and k >= 1; got {commit}, {k}")
+        self.commit, self.k = float(commit), int(k)
+        self.reset()
+
+    def reset(self) -> None:
+        self.pose = (0.0, 0.0, 0.0)
+        self.points: list[tuple[float, float, float]] = []
+        self.reading: tuple[float, float] | None = None
+        self.committed = False  # the last update steered by the memory
+
+    def move(self, forward: float, heading_offset: float) -> None:
+        self.pose = move_pose(self.pose, forward, heading_offset)
+
+    def update(self, alpha: float, psi: float, rho: float | None = None) -> None:
+        x, y, th = self.pose
+        self.reading = (alpha, psi)
+        self.committed = rho is not None and rho < self.commit and bool(self.points)
+        if not self.committed and rho is not None:
+            self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi))
+
+    def estimate(self) -> tuple[float, float] | None:
+        if self.reading is None:
+            return None
+        if not self.committed:
+            return self.reading
+        x, y, th = self.pose
+        pts = np.asarray(self.points[-self.k :])
+        gx, gy = pts[:, 0].mean(), pts[:, 1].mean()
+        g_th = math.atan2(np.sin(pts[:, 2]).mean(), np.cos(pts[:, 2]).mean())
+        return wrap(math.atan2(gy - y, gx - x) - th), wrap(g_th - th)

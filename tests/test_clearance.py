@@ -122,7 +122,7 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
     assert all(m["episodes"] == 2 for m in res["methods"].values())
     for method, msg in ((f"oracle@safe:{tmp_path / 'none'}", "does not exist"), ("oracle@safe:models/pose-128", "not a trained clearance run"),
                         ("oracle@clear0.2", "add @safe:RUN"),
-                        (f"models/pose-128@odo@safe:{clr}", "drop one of them"), (f"oracle@safe:{clr}", None)):
+                        (f"oracle@safe:{clr}", None)):
         if msg is None:
             assert make_controller(method, 128).name == f"oracle@safe:{clr.name}"
             continue
@@ -131,3 +131,32 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
     r = cli("pretrain", "--model", "clearance", "--dataset", val, "--out", tmp_path / "bad")
     assert r.returncode == 2 and "drop --dataset" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
+
+
+def test_an_override_moves_the_pose_servos_odometry_by_the_executed_step(clearance_run):
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from lvs.episodes import Episode
+    from lvs.geometry import step_pose, wrap
+    from lvs.rollout import run_episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    start = env.world_for("textured_0000").scene.sample_open_pose(np.random.default_rng(4), 0.6, 2.0)
+    goal = start
+    for a in [3, 4, 4, 3, 3, 2, 3, 3]:
+        goal = step_pose(goal, a)
+    ctrl = make_controller(f"models/pose-128@commit0.6@safe:{clearance_run[0]}@clear0.99", 128)
+    seen = []
+
+    def hook(obs, info, action, reward, term, trunc, ninfo, c):
+        seen.append((c.inner.filter.pose, ninfo["pose"], bool(ninfo["collision"])))
+
+    run_episode(env, ctrl, Episode("textured_0000", start, goal), on_step=hook)
+    env.close()
+    moved = [(f, p) for f, p, hit in seen if not hit]
+    assert ctrl.overrides > 0 and len(moved) > 1  # nothing has 0.99 m: the roomiest action, mostly another one
+    c, s = math.cos(start[2]), math.sin(start[2])
+    for (fx, fy, fth), (x, y, th) in moved:
+        dx, dy = x - start[0], y - start[1]
+        assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
+        assert abs(wrap(fth - (th - start[2]))) < 1e-6

@@ -82,3 +82,31 @@ def test_pbvs_odo_reaches_the_goal_and_tracks_the_env_pose():
     assert rec.success, rec
     assert fx == pytest.approx(c * dx + s * dy, abs=1e-6) and fy == pytest.approx(-s * dx + c * dy, abs=1e-6)
     assert abs(wrap(fth - (th - start[2]))) < 1e-6
+
+
+def test_memory_steers_by_the_placed_goal_below_the_commit_distance():
+    from eval.goalfilter import GoalMemory
+
+    goal = (1.0, 0.5, 0.3)  # in the odometry frame (the start pose is the origin)
+    mem = GoalMemory(0.6, k=2)
+    assert mem.estimate() is None
+    truth = []
+    for a in (3, 4, 3, 3):  # readings from afar: exact, so each placement is the goal itself
+        x, y, th = mem.pose
+        alpha, rho = math.atan2(goal[1] - y, goal[0] - x) - th, math.hypot(goal[0] - x, goal[1] - y)
+        mem.update(wrap(alpha), wrap(goal[2] - th), rho)
+        assert not mem.committed and mem.estimate() == (wrap(alpha), wrap(goal[2] - th))
+        truth.append(mem.estimate())
+        mem.move(0.1, [0.0, 0.0, 0.2, 0.0][len(truth) - 1])
+    mem.update(-2.0, 1.0, 0.3)  # near: a wrong reading, below the commit distance, is not followed
+    x, y, th = mem.pose
+    alpha, psi = mem.estimate()
+    assert mem.committed and len(mem.points) == 4
+    assert alpha == pytest.approx(wrap(math.atan2(goal[1] - y, goal[0] - x) - th), abs=1e-9) and psi == pytest.approx(wrap(goal[2] - th))
+    mem.update(0.5, 0.0, 1.5)  # far again: the reading leads
+    assert not mem.committed and mem.estimate() == (0.5, 0.0)
+    mem.reset()
+    mem.update(-2.0, 1.0, 0.3)  # near with no placement yet: the reading is all there is, and it is placed
+    assert mem.estimate() == (-2.0, 1.0) and len(mem.points) == 1
+    with pytest.raises(ValueError):
+        GoalMemory(0.0)

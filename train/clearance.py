@@ -52,7 +52,7 @@ class ClearanceConfig:
     """Seed of the poses (--seed is the training's)."""
     val_frames: int = 2000
     """Val-split frames on which the error is monitored and the checkpoint chosen."""
-    steps: int = 4000
+    steps: int = 2000
     """Optimizer steps."""
     batch_size: int = 128
     """Images per step."""
@@ -286,8 +286,6 @@ class SafeController:
     the action nearest in heading with that much room, or the roomiest if none has."""
 
     def __init__(self, inner, net, clear: float = 0.2, name: str | None = None):
-        if getattr(inner, "filter", None) is not None:
-            raise UserError("@safe changes the action after the servo chose it, which @odo's odometry would not see; drop one of them")
         self.inner, self.net, self.clear = inner, net, float(clear)
         self.name = name or f"{inner.name}@safe"
         self.last_free: np.ndarray | None = None
@@ -306,6 +304,8 @@ class SafeController:
 
         from lvs.controllers import STOP, Motion
 
+        odometry = getattr(self.inner, "filter", None)  # a pose servo's @odo / @commit: it moved by the action it chose
+        before = odometry.pose if odometry is not None else None
         action = self.inner.act(observation, info)
         if isinstance(action, Motion) or int(action) == STOP:
             return action
@@ -316,6 +316,9 @@ class SafeController:
         off = np.asarray(HEADING_OFFSETS)
         ok = np.flatnonzero(free >= self.clear)
         self.overrides += 1
-        if len(ok) == 0:
-            return int(np.argmax(free))
-        return int(ok[np.argmin(np.abs(off[ok] - off[action]))])
+        new = int(np.argmax(free)) if len(ok) == 0 else int(ok[np.argmin(np.abs(off[ok] - off[action]))])
+        if odometry is not None:  # the step executed is this one
+            from lvs.geometry import STEP_FORWARD, move_pose
+
+            odometry.pose = move_pose(before, STEP_FORWARD, HEADING_OFFSETS[new])
+        return new

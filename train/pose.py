@@ -254,6 +254,7 @@ class PoseController:
         self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")  # corr as recorded
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
+        self.last_rho: float | None = None  # and the distance
         self.last_input = None  # and what it was read from
         self.filter = None  # RUN@odo: a goal filter (eval.goalfilter.GoalFilter) fusing the readings with the odometry
         self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
@@ -293,11 +294,14 @@ class PoseController:
             self.filter.reset()
 
     def read(self, x) -> tuple[float, float]:
-        """``(alpha, psi)`` the regressor reads from its ``(C, 32, 32)`` input (:func:`features`)."""
+        """``(alpha, psi)`` the regressor reads from its ``(C, 32, 32)`` input (:func:`features`);
+        its distance ``rho`` is kept in ``last_rho``."""
         import torch
 
         with torch.no_grad():
-            a, p = angles(self.net(x[None]))
+            out = self.net(x[None])
+        a, p = angles(out)
+        self.last_rho = float(torch.exp(out[0, 4]))
         return float(a[0]), float(p[0])
 
     def act(self, observation: dict, info: dict) -> int:
@@ -307,7 +311,10 @@ class PoseController:
         self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
         alpha, psi = self.last_pose = self.read(self.last_input)
         if self.filter is not None:
-            self.filter.update(alpha, psi)
+            if getattr(self.filter, "uses_rho", False):
+                self.filter.update(alpha, psi, self.last_rho)
+            else:
+                self.filter.update(alpha, psi)
             alpha, psi = self.filter.estimate()
         action = self.steer(alpha, psi)
         if self.filter is not None:
