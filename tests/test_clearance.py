@@ -11,7 +11,7 @@ import pytest
 
 from lvs.errors import UserError
 
-SMALL = ("--model", "clearance", "--frames", 40, "--val-frames", 12, "--steps", 6, "--eval-every", 3, "--batch-size", 8)
+SMALL = ("--model", "clearance", "--clear-frames", 40, "--clear-val-frames", 12, "--steps", 6, "--eval-every", 3, "--batch-size", 8)
 
 
 def cli(*args, env=None):

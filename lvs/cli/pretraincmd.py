@@ -58,8 +58,8 @@ def pretrain(
     dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
     pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
     pose_inputs: Annotated[str, typer.Option(help="--model pose: " + doc(PM, "inputs"))] = PM.inputs,
-    frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "frames"))] = CL.frames,
-    val_frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "val_frames"))] = CL.val_frames,
+    clear_frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "frames"))] = CL.frames,
+    clear_val_frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "val_frames"))] = CL.val_frames,
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN); or, with --model clearance, the free distance ahead along each action's heading from the current RGB image, on exact labels at random poses of the train scenes (train/clearance.py; a safety layer for any servo: lvs eval --method METHOD@safe:RUN). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
@@ -94,10 +94,10 @@ def pretrain(
                                            ("checkpoint-every", checkpoint_every, None)) if v != d]
         if given:
             raise UserError(f"--model clearance renders its own frames of the train and val scenes and has its own schedule "
-                            f"(--frames, --val-frames, --steps, --lr); drop {', '.join(given)}")
+                            f"(--clear-frames, --clear-val-frames, --steps, --lr); drop {', '.join(given)}")
         from train.clearance import run as run_clearance
 
-        typer.echo(str(run_clearance(CL(out=out or CL.out, frames=frames, val_frames=val_frames, steps=pick(steps, CL.steps),
+        typer.echo(str(run_clearance(CL(out=out or CL.out, frames=clear_frames, val_frames=clear_val_frames, steps=pick(steps, CL.steps),
                                         batch_size=pick(batch_size, CL.batch_size), lr=pick(lr, CL.lr), seed=seed, device=device,
                                         eval_every=pick(eval_every, CL.eval_every)))))
         return
