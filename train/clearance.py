@@ -20,7 +20,6 @@ most room. Run folder: ``config.json`` + ``model.safetensors``, ``checkpoints/``
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import sys
@@ -256,13 +255,6 @@ def run(cfg: ClearanceConfig) -> Path:
         log.close()
     print(f"clearance: best val MAE {state['best']['val_mae_m']:.3f} m at step {state['best']['step']}", file=sys.stderr)
     return cfg.out
-
-
-def is_clearance_run(run: Path) -> bool:
-    try:
-        return json.loads((Path(run) / "config.json").read_text()).get("kind") == CLEARANCE_KIND
-    except (OSError, ValueError):
-        return False
 
 
 def load(run: Path, device: str = "cpu"):
