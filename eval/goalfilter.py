@@ -115,20 +115,26 @@ class GoalFilter:
 
 
 class GoalMemory:
-    """Dead reckoning for the last metre (``RUN@commitR`` of a pose regressor): near the goal a
-    single view says little about where the goal is (the baseline is small against the scene's
-    depth), and the regressor, read there, mostly says "ahead" while the robot passes by it
-    (README, session 33). Each reading with a predicted distance ``rho`` of at least ``commit`` m
-    places the goal in the odometry frame (the current pose, then ``rho`` along ``alpha``); below
-    it, the robot steers toward the mean of the last ``k`` such placements instead of the reading
-    (the first reading is placed whatever its distance)."""
+    """Dead reckoning where a single reading is not to be trusted (``RUN@commitR`` and ``RUN@keepV``
+    of a pose regressor).
 
-    uses_rho = True  # PoseController passes the regressor's distance to update()
+    - ``commit``: near the goal a single view says little about where the goal is (the baseline is
+      small against the scene's depth), and the regressor, read there, mostly says "ahead" while the
+      robot passes by it (README, session 33).
+    - ``keep``: where the estimator finds little of the goal view in the current image (the map's
+      co-visible share below ``keep``), the goal has mostly left the field of view and the reading's
+      bearing is a guess (a median error of 94 degrees below a 10% share, session 33).
 
-    def __init__(self, commit: float, k: int = 3):
-        if not (commit > 0 and k >= 1):
-            raise ValueError(f"GoalMemory needs commit > 0 and k >= 1; got {commit}, {k}")
-        self.commit, self.k = float(commit), int(k)
+    Each trusted reading places the goal in the odometry frame (the current pose, then the predicted
+    ``rho`` along ``alpha``); on an untrusted one the robot steers toward the mean of the last ``k``
+    placements instead of the reading (the first reading is placed whatever it says)."""
+
+    uses_reading = True  # PoseController passes the regressor's distance and the map's co-visible share to update()
+
+    def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None):
+        if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)):
+            raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, and k >= 1; got {commit}, {keep}, {k}")
+        self.commit, self.keep, self.k = commit, keep, int(k)
         self.reset()
 
     def reset(self) -> None:
@@ -140,10 +146,12 @@ class GoalMemory:
     def move(self, forward: float, heading_offset: float) -> None:
         self.pose = move_pose(self.pose, forward, heading_offset)
 
-    def update(self, alpha: float, psi: float, rho: float | None = None) -> None:
+    def update(self, alpha: float, psi: float, rho: float | None = None, valid: float | None = None) -> None:
         x, y, th = self.pose
         self.reading = (alpha, psi)
-        self.committed = rho is not None and rho < self.commit and bool(self.points)
+        doubt = ((self.commit is not None and rho is not None and rho < self.commit)
+                 or (self.keep is not None and valid is not None and valid < self.keep))
+        self.committed = doubt and bool(self.points)
         if not self.committed and rho is not None:
             self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi))
 

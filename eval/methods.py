@@ -112,17 +112,18 @@ def make_pbvs(method: str, seed: int = 0):
 
 POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default), "
                 "@odo or @odoSIGMA (fuse the episode's readings with the odometry, eval.goalfilter; SIGMA in deg, 6 by default), "
-                "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal)")
+                "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal), "
+                "@keepV (the same where the map's co-visible share is below V: the goal has left the view)")
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kbetaK][@turnDEG][@odo[SIGMA] | @commitR]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kbetaK][@turnDEG][@odo[SIGMA] | @commitR | @keepV]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
-    odo = commit = None
+    odo = commit = keep = None
     for o in opts:
         if (mo := re.fullmatch(r"odo(\d+\.?\d*)?", o)) is not None:
             odo = float(mo.group(1) or 6.0)
@@ -133,6 +134,11 @@ def make_pose(method: str, resolution: int):
             commit = float(mo.group(1))
             if commit <= 0:
                 raise UserError(f"@commit's distance must be positive in {method!r}")
+            continue
+        if (mo := re.fullmatch(r"keep(\d+\.?\d*|\.\d+)", o)) is not None:
+            keep = float(mo.group(1))
+            if not 0 < keep < 1:
+                raise UserError(f"@keep's co-visible share must be in (0, 1) in {method!r}, e.g. @keep0.1")
             continue
         m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
@@ -145,16 +151,16 @@ def make_pose(method: str, resolution: int):
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
-    if odo is not None and commit is not None:
-        raise UserError(f"@odo and @commit in {method!r} are two ways of steering by the odometry; keep one")
+    if odo is not None and (commit, keep) != (None, None):
+        raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if odo is not None:
         from eval.goalfilter import GoalFilter
 
         ctrl.filter = GoalFilter(odo)
-    if commit is not None:
+    if (commit, keep) != (None, None):
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit)
+        ctrl.filter = GoalMemory(commit, keep=keep)
     return ctrl
 
 

@@ -110,3 +110,24 @@ def test_memory_steers_by_the_placed_goal_below_the_commit_distance():
     assert mem.estimate() == (-2.0, 1.0) and len(mem.points) == 1
     with pytest.raises(ValueError):
         GoalMemory(0.0)
+
+
+def test_memory_steers_by_the_placed_goal_where_the_map_sees_little_of_the_goal():
+    from eval.goalfilter import GoalMemory
+
+    goal = (1.0, -0.4, 0.0)
+    mem = GoalMemory(keep=0.1, k=1)
+    x, y, th = mem.pose
+    mem.update(math.atan2(goal[1], goal[0]), 0.0, math.hypot(goal[0], goal[1]), 0.6)  # a sure reading: placed
+    assert not mem.committed and len(mem.points) == 1
+    mem.move(0.1, 0.5)
+    mem.update(1.2, 0.0, 0.2, 0.05)  # the goal view has left the image: the reading is not followed, nor placed
+    x, y, th = mem.pose
+    assert mem.committed and len(mem.points) == 1
+    assert mem.estimate()[0] == pytest.approx(wrap(math.atan2(goal[1] - y, goal[0] - x) - th), abs=1e-9)
+    mem.update(0.3, 0.0, 0.9, 0.05 + 0.1)  # seen again: followed
+    assert not mem.committed and mem.estimate() == (0.3, 0.0)
+    with pytest.raises(ValueError):
+        GoalMemory()  # neither commit nor keep: nothing to doubt
+    with pytest.raises(ValueError):
+        GoalMemory(keep=1.5)
