@@ -131,3 +131,32 @@ def test_memory_steers_by_the_placed_goal_where_the_map_sees_little_of_the_goal(
         GoalMemory()  # neither commit nor keep: nothing to doubt
     with pytest.raises(ValueError):
         GoalMemory(keep=1.5)
+
+
+def test_pose_keep_doubts_exactly_the_steps_whose_map_sees_little_of_the_goal():
+    """``models/pose-128@keep0.3`` on a real episode (the shipped regressor and estimator, real
+    renders): the memory takes over on the steps, after the first, whose estimated map has a
+    co-visible share below 0.3, and only on those; there it steers toward the placed goal."""
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from lvs.geometry import step_pose
+    from lvs.rollout import run_episode
+    from lvs.episodes import Episode
+
+    env = ServoNavEnv(scenes="train", resolution=128)
+    start = env.world_for("nontextured_0000").scene.sample_open_pose(np.random.default_rng(1), 0.6, 2.0)
+    goal = start
+    for a in [6, 6, 3, 3, 3, 3, 3, 3, 3, 0, 0]:  # the goal view is first seen at a slant: the share dips below 0.3
+        goal = step_pose(goal, a)
+    ctrl = make_controller("models/pose-128@keep0.3", 128)
+    seen = []
+
+    def hook(obs, info, action, reward, term, trunc, ninfo, c):
+        seen.append((float(c.last_input[2].mean()), c.filter.committed, c.filter.estimate(), c.last_pose))
+
+    run_episode(env, ctrl, Episode("nontextured_0000", start, goal), on_step=hook)
+    env.close()
+    assert any(c for _, c, _, _ in seen) and not all(c for _, c, _, _ in seen), [(round(s, 2), c) for s, c, _, _ in seen]
+    for i, (share, committed, est, reading) in enumerate(seen):
+        assert committed == (i > 0 and share < 0.3), (i, share, committed)
+        assert (est == reading) == (not committed)

@@ -154,7 +154,8 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
         r = cli("pretrain", *args, "--out", tmp_path / "bad")
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not (tmp_path / "bad").exists()
-    for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45")):
+    for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45"),
+                        (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
     with pytest.raises(UserError, match="reads 128x128"):

@@ -59,14 +59,16 @@ def demo(
     typer.echo(markdown(cres), nl=False)
     typer.echo("[demo] eval on the held-out test episodes (the @corr, pbvs-corr and pose-128 rows see RGB only: the estimator's map, no depth; "
                "pbvs-corr steers by the planar essential matrix of the estimated matches, pose-128 by a pose regressor trained on them; "
-               "the last row averages 3 such regressors and lets a learned clearance check veto actions that would drive into a wall)")
+               "the last row averages 3 such regressors, steers by its odometry toward where it last placed the goal when the goal leaves the view, "
+               "and lets a learned clearance check veto actions that would drive into a wall)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
                               methods=["oracle", "ibvs", f"ibvs-corr:{corr}-gtdepth", str(run_dir), str(ft_dir),
                                        f"{ft_dir}/best", f"{ft_dir}@corr:{corr}",
                                        f"pbvs-corr:{corr}-ft2@kbeta-0.1@thr0.5",  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
                                        str(corr.parent / "pose-128"),  # the learned pose regressor on corr-128-ft2's map (lvs pretrain --model pose, seed 2; README)
-                                       # its 3 seeds as one ensemble, guarded by the learned clearance check (the val choice of session 33; README)
-                                       "+".join(str(corr.parent / f"pose-128{s}") for s in ("-s0", "-s1", "")) + f"@safe:{corr.parent / 'clearance-128'}@clear0.4"],
+                                       # its 3 seeds as one ensemble that steers by its odometry where the goal has left the view,
+                                       # guarded by the learned clearance check (the val choices of sessions 33-34; README)
+                                       "+".join(str(corr.parent / f"pose-128{s}") for s in ("-s0", "-s1", "")) + f"@keep0.2@safe:{corr.parent / 'clearance-128'}@clear0.4"],
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
