@@ -161,9 +161,8 @@ def _modules():
             pos = self._pos(h, w, d, c8.device)
             x = c8.flatten(2).transpose(1, 2) + pos
             y = g8.flatten(2).transpose(1, 2) + pos
-            for layer in self.layers:  # x, y = layer(x, y), layer(y, x), as one batch (one thread's dispatch, not two)
-                xy = layer(torch.cat([x, y]), torch.cat([y, x]))
-                x, y = xy[:b], xy[b:]
+            for layer in self.layers:
+                x, y = layer(x, y), layer(y, x)
             # global match: expected goal position under the softmax of the correlation
             scores = x @ y.transpose(1, 2) / math.sqrt(d)  # (B, hw, hw)
             if self.cfg.dustbin:
