@@ -58,6 +58,33 @@ def test_frames_are_deterministic_by_seed(tmp_path, monkeypatch):
     assert np.array_equal(a["rgb"], b["rgb"]) and np.array_equal(a["free"], b["free"]) and not np.array_equal(a["free"], c["free"])
 
 
+def test_frames_resume_after_an_interruption_and_match_an_uninterrupted_run(tmp_path, monkeypatch):
+    import train.clearance as clearance
+
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "whole"))
+    whole = np.load(clearance.frames("train", 5, 3, 128, chunk=2))
+    monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cut"))
+    real, calls = clearance.free_distances, []
+
+    def dies_on_the_fourth(scene, pose):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # killed inside the second chunk
+        return real(scene, pose)
+
+    monkeypatch.setattr(clearance, "free_distances", dies_on_the_fourth)
+    with pytest.raises(KeyboardInterrupt):
+        clearance.frames("train", 5, 3, 128, chunk=2)
+    parts = list((tmp_path / "cut" / "clearance").glob("*.parts/chunk-*.npz"))
+    assert len(parts) == 1  # the first chunk was kept
+    calls.clear()
+    monkeypatch.setattr(clearance, "free_distances", lambda scene, pose: calls.append(1) or real(scene, pose))
+    resumed = np.load(clearance.frames("train", 5, 3, 128, chunk=3))
+    assert len(calls) == 3  # the rerun labels only the 3 frames left
+    assert np.array_equal(whole["rgb"], resumed["rgb"]) and np.array_equal(whole["free"], resumed["free"])
+    assert not list((tmp_path / "cut" / "clearance").glob("*.parts"))
+
+
 def test_a_run_chooses_on_val_and_resumes_exactly(clearance_run):
     import shutil
 

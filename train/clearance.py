@@ -19,9 +19,9 @@ most room. Run folder: ``config.json`` + ``model.safetensors``, ``checkpoints/``
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import math
-import os
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -98,13 +98,15 @@ def pool(rgb: np.ndarray) -> np.ndarray:
     return np.round(x).astype(np.uint8)
 
 
-def frames(split: str, n: int, seed: int, resolution: int, desc: str | None = None) -> Path:
+def frames(split: str, n: int, seed: int, resolution: int, desc: str | None = None, chunk: int = 2000) -> Path:
     """``$LVS_CACHE/clearance/<split>-<n>-s<seed>-<res>.npz``: ``rgb`` (N, 64, 64, 3) uint8 of random
     free poses (uniform over the split's scenes and their free space, heading uniform) and ``free``
-    (N, 7) float32; built when missing (a few minutes: rendering only)."""
+    (N, 7) float32; built when missing (a few minutes: rendering only), in resumable chunks of
+    ``chunk`` frames (``lvs.cache.build_chunked``: a rerun after an interruption renders only the
+    rest, and the frames are those of an uninterrupted run)."""
     from tqdm import tqdm
 
-    from lvs.cache import cache_dir
+    from lvs.cache import build_chunked, cache_dir
     from lvs.env import ServoNavEnv
     from lvs.scenes import ROBOT_RADIUS
 
@@ -112,20 +114,28 @@ def frames(split: str, n: int, seed: int, resolution: int, desc: str | None = No
     if path.exists():
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
-    env = ServoNavEnv(scenes=split, resolution=resolution)
     rng = np.random.default_rng([seed, int(hashlib.sha1(split.encode()).hexdigest()[:8], 16)])
-    rgb, free = np.zeros((n, SIDE, SIDE, 3), np.uint8), np.zeros((n, NUM_ACTIONS), np.float32)
-    try:
-        for i in tqdm(range(n), desc=desc or f"clearance frames ({split})", unit="frame", file=sys.stderr, dynamic_ncols=True):
+    env = ServoNavEnv(scenes=split, resolution=resolution)
+    bar = tqdm(total=n, desc=desc or f"clearance frames ({split})", unit="frame", file=sys.stderr, dynamic_ncols=True)
+
+    def make(k: int) -> dict:
+        rgb, free = np.zeros((k, SIDE, SIDE, 3), np.uint8), np.zeros((k, NUM_ACTIONS), np.float32)
+        for i in range(k):
             world = env.world_for(env.scene_ids[int(rng.integers(len(env.scene_ids)))])
             pose = world.scene.sample_free_pose(rng, clearance=ROBOT_RADIUS + 0.01)
             rgb[i] = pool(world.render(pose)[0])
             free[i] = free_distances(world.scene, pose)
-    finally:
-        env.close()
-    tmp = path.with_name(f".tmp{os.getpid()}-{path.name}")
-    np.savez(tmp, rgb=rgb, free=free)
-    os.replace(tmp, path)
+            bar.update(1)
+        return {"rgb": rgb, "free": free}
+
+    with open(path.with_suffix(".lock"), "w") as lock:  # two runs started together: one renders, the other waits
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if not path.exists():
+                build_chunked(path, n, chunk, rng, make, bar)
+        finally:
+            bar.close()
+            env.close()
     return path
 
 

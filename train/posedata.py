@@ -20,18 +20,14 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
-import json
-import os
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from lvs.cache import cache_dir
+from lvs.cache import build_chunked, cache_dir, save_npz
 
 CHUNK = 500
-CHUNKS = "chunk-[0-9][0-9][0-9][0-9].npz"
 PAIRS_VERSION = 1
 
 
@@ -41,12 +37,6 @@ def estimator_key(corr: Path) -> str:
         p = Path(corr) / name
         h.update(p.read_bytes() if p.exists() else b"")
     return h.hexdigest()[:16]
-
-
-def _save_npz(path: Path, **arrays) -> None:
-    tmp = path.with_name(f".tmp{os.getpid()}-{path.name}")  # not a chunk-*.npz: a killed write is never read as a chunk
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
 
 
 def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, desc: str | None = None, chunk: int = CHUNK,
@@ -75,35 +65,28 @@ def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: in
     from lvs.proc import use_servo_threads
     from train.pose import features, pose_targets
 
-    parts = path.with_suffix(".parts")
-    parts.mkdir(parents=True, exist_ok=True)
-    done = sorted(parts.glob(CHUNKS))
     rng = np.random.default_rng(seed)
-    if done:
-        rng.bit_generator.state = json.loads(np.load(done[-1])["rng"].item())  # where the last saved chunk left the sampler
     threads = use_servo_threads()  # one pair at a time beside the renderer: a second thread does not pay
     env = ServoNavEnv(scenes=split, resolution=resolution)
     est = Estimator(Path(corr), resolution, what="--corr")
-    bar = tqdm(total=n, initial=min(len(done) * chunk, n), desc=desc or f"pose pairs ({split})", unit="pair", file=sys.stderr,
-               dynamic_ncols=True)
+    bar = tqdm(total=n, desc=desc or f"pose pairs ({split})", unit="pair", file=sys.stderr, dynamic_ncols=True)
+
+    def make(k: int) -> dict:
+        maps, poses = [], []
+        for _ in range(k):
+            ep = env.sample_episode(rng)
+            obs, _ = env.reset(options={"episode": ep})
+            maps.append(features(est, obs["rgb"], obs["goal_rgb"], inputs)[1].half().numpy())
+            poses.append(pose_targets(ep.start_pose, ep.goal_pose))
+            bar.update(1)
+        return {"x": np.stack(maps), "pose": np.array(poses, np.float32)}
+
     try:
-        for c in range(len(done), -(-n // chunk)):
-            maps, poses = [], []
-            for _ in range(min(chunk, n - c * chunk)):
-                ep = env.sample_episode(rng)
-                obs, _ = env.reset(options={"episode": ep})
-                maps.append(features(est, obs["rgb"], obs["goal_rgb"], inputs)[1].half().numpy())
-                poses.append(pose_targets(ep.start_pose, ep.goal_pose))
-                bar.update(1)
-            _save_npz(parts / f"chunk-{c:04d}.npz", x=np.stack(maps), pose=np.array(poses, np.float32),
-                      rng=np.array(json.dumps(rng.bit_generator.state)))
+        build_chunked(path, n, chunk, rng, make, bar)
     finally:
         bar.close()
         env.close()
         torch.set_num_threads(threads)
-    chunks = [np.load(p) for p in sorted(parts.glob(CHUNKS))]
-    _save_npz(path, x=np.concatenate([c["x"] for c in chunks]), pose=np.concatenate([c["pose"] for c in chunks]))
-    shutil.rmtree(parts)
 
 
 def visited_states(controller, split: str, episodes: int, seed: int | list[int], out: Path, desc: str = "dagger") -> dict:
@@ -133,5 +116,5 @@ def visited_states(controller, split: str, episodes: int, seed: int | list[int],
     finally:
         env.close()
         torch.set_num_threads(threads)
-    _save_npz(Path(out), x=np.stack(X), pose=np.array(P, np.float32))
+    save_npz(Path(out), x=np.stack(X), pose=np.array(P, np.float32))
     return {"rollout_success": float(np.mean(ok)), "states": len(X)}
