@@ -46,13 +46,11 @@ def build_chunked(path: Path, n: int, chunk: int, rng, make, bar=None) -> Path:
         rng.bit_generator.state = json.loads(np.load(done[-1])["rng"].item())  # where the last saved chunk left the sampler
     if bar is not None:
         bar.update(min(rows, n))
-    for c in range(len(done), 10**4):
+    c = len(done)
+    while rows < n:
         k = min(chunk, n - rows)
-        if k <= 0:
-            break
-        arrays = make(k)
-        save_npz(parts / f"chunk-{c:04d}.npz", **arrays, rng=np.array(json.dumps(rng.bit_generator.state)))
-        rows += k
+        save_npz(parts / f"chunk-{c:04d}.npz", **make(k), rng=np.array(json.dumps(rng.bit_generator.state)))
+        rows, c = rows + k, c + 1
     chunks = [np.load(p) for p in sorted(parts.glob(CHUNKS))]
     keys = [key for key in chunks[0].files if key != "rng"]
     save_npz(path, **{key: np.concatenate([ch[key] for ch in chunks]) for key in keys})
