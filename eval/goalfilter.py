@@ -78,8 +78,10 @@ class GoalFilter:
             self._cached_pose = self.pose
         return self._cached
 
-    def update(self, alpha: float, psi: float) -> None:
-        """One fit: the goal's bearing ``alpha`` and relative heading ``psi`` from the current pose."""
+    def update(self, alpha: float, psi: float, rho: float | None = None, valid: float | None = None) -> None:
+        """One fit: the goal's bearing ``alpha`` and relative heading ``psi`` from the current pose
+        (the reading's distance ``rho`` and the map's co-visible share ``valid``, which the same call
+        gives :class:`GoalMemory`, are not used here)."""
         self.log_pos += self._log_like(self._bearings() - alpha)
         self.log_head += self._log_like(self.headings - (self.pose[2] + psi))
         self.updates += 1
@@ -128,8 +130,6 @@ class GoalMemory:
     Each trusted reading places the goal in the odometry frame (the current pose, then the predicted
     ``rho`` along ``alpha``); on an untrusted one the robot steers toward the mean of the last ``k``
     placements instead of the reading (the first reading is placed whatever it says)."""
-
-    uses_reading = True  # PoseController passes the regressor's distance and the map's co-visible share to update()
 
     def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None):
         if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)):

@@ -3,7 +3,9 @@ No simulator import, so offline training and evaluation code can use it without 
 
 from __future__ import annotations
 
+import fcntl
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -14,6 +16,16 @@ def cache_dir() -> Path:
 
 
 CHUNKS = "chunk-[0-9][0-9][0-9][0-9].npz"
+
+
+@contextmanager
+def locked(path: Path):
+    """Hold an exclusive lock on ``path.with_suffix(".lock")`` (its folder made if missing), so that
+    of several runs started together to build the same cache entry one builds and the others wait."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
 
 
 def save_npz(path: Path, **arrays) -> None:

@@ -9,7 +9,7 @@ import hashlib
 
 import numpy as np
 
-from lvs.scenes import FAMILIES, TEXTURE_PX, WALL_THICKNESS, Box, Scene, scene_id, split_of
+from lvs.scenes import FAMILIES, TEXTURE_PX, WALL_THICKNESS, Box, Scene, scene_id, split_of, texture_set_of
 from lvs.textures import PATTERNS, TextureSpec, random_color
 
 
@@ -133,17 +133,16 @@ def _runs_along(pad: np.ndarray, doors: set, axis: int, n_walls: int, n_cells: i
     return runs
 
 
-def _texture(rng, split: str, textured: bool, color=None) -> TextureSpec:
+def _texture(rng, tex_set: str, textured: bool, color=None) -> TextureSpec:
     color = color if color is not None else random_color(rng)
     if not textured:
         return TextureSpec("plain", "plain", 0, 1, 1, color)
-    tex_set = "test" if split == "test" else "train"  # val scenes: train textures (module docstring)
     patterns = PATTERNS[tex_set]
     pat = patterns[int(rng.integers(len(patterns)))]
     return TextureSpec(tex_set, pat, int(rng.integers(2**31)), TEXTURE_PX, TEXTURE_PX, color)
 
 
-def _place_furniture(rng, lab, cs, doors, split, boxes_out):
+def _place_furniture(rng, lab, cs, doors, tex_set, boxes_out):
     nx, ny = lab.shape
     door_pts = []
     for i, j, ax in doors:
@@ -182,7 +181,7 @@ def _place_furniture(rng, lab, cs, doors, split, boxes_out):
         if any(not (fp[1] + 0.7 < q[0] or q[1] + 0.7 < fp[0] or fp[3] + 0.7 < q[2] or q[3] + 0.7 < fp[2]) for q in placed):
             continue
         placed.append(fp)
-        tex = _texture(rng, split, True)
+        tex = _texture(rng, tex_set, True)
         boxes_out.append(Box((x, y, hz / 2), (sx / 2, sy / 2, hz / 2), "furniture", tex))
 
 
@@ -196,7 +195,7 @@ def generate(family: str, index: int) -> Scene:
         raise ValueError(f"unknown scene family {family!r}; use one of {', '.join(FAMILIES)}")
     if index < 0:
         raise ValueError(f"scene index must be >= 0, got {index}")
-    split = split_of(index)
+    split, tex_set = split_of(index), texture_set_of(index)
     rng = np.random.default_rng(_seed(family, index, "layout"))
     look = np.random.default_rng(_seed(family, index, "look"))
     textured = family != "nontextured"
@@ -218,7 +217,7 @@ def generate(family: str, index: int) -> Scene:
         color = None
         if family == "nontextured":  # plain walls: the room's colour, each wall a little different
             color = _jitter(look, room_colors[max(rooms)])
-        tex = _texture(look, split, textured, color)
+        tex = _texture(look, tex_set, textured, color)
         if axis == 0:
             c = (const * cs, (a + b) / 2 * cs, wall_h / 2)
             half = (t, length / 2 + t, wall_h / 2)
@@ -228,10 +227,10 @@ def generate(family: str, index: int) -> Scene:
         boxes.append(Box(c, half, "wall", tex))
     floor_color = random_color(look, sat=(0.1, 0.5), val=(0.35, 0.75))
     boxes.append(Box((W / 2, H / 2, -0.01), (W / 2 + 0.2, H / 2 + 0.2, 0.01), "floor",
-                     _texture(look, split, textured, floor_color)))
+                     _texture(look, tex_set, textured, floor_color)))
     ceil_color = random_color(look, sat=(0.0, 0.1), val=(0.85, 0.97))
     boxes.append(Box((W / 2, H / 2, wall_h + 0.01), (W / 2 + 0.2, H / 2 + 0.2, 0.01), "ceiling",
                      TextureSpec("plain", "plain", 0, 1, 1, ceil_color)))
     if family == "textured":
-        _place_furniture(rng, lab, cs, doors, split, boxes)
+        _place_furniture(rng, lab, cs, doors, tex_set, boxes)
     return Scene(scene_id(family, index), family, index, split, cs, lab, boxes, wall_h)

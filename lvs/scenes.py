@@ -11,10 +11,12 @@ into long boxes. Families (the paper's Table III):
 Scene ids are ``"{family}_{index:04d}"``. Indices below ``VAL_INDEX_BASE`` are training scenes,
 indices from ``VAL_INDEX_BASE`` validation scenes and from ``TEST_INDEX_BASE`` on test scenes. Every
 index has its own layout seed, so the three splits never share a layout. Test scenes use the test
-texture set (disjoint pattern generators, see ``lvs.textures``); validation scenes use the train
-texture set: val exists for choosing (checkpoints, variants, settings), and giving it the test's
-unseen texture families would let those choices see test-split appearance, so the only texture
-shift stays the one the test split measures, once.
+texture set (disjoint pattern generators, see ``lvs.textures``). Validation scenes below
+``VAL_TEXTURE_BASE`` (the default val scenes among them) use the train texture set; val scenes from
+``VAL_TEXTURE_BASE`` on use a val texture set of their own, disjoint from both. Val exists for
+choosing (checkpoints, variants, settings): giving it the test's unseen texture families would let
+those choices see test-split appearance, while its own unseen families let a choice see *a* texture
+shift, as the test split's is, without seeing the test's (``texture_set_of``).
 
 Collision checks and free-space sampling use the scene's 2D footprint (exact disc-vs-box tests and a
 rasterised occupancy / clearance map); the simulator only renders.
@@ -35,6 +37,8 @@ from lvs.textures import TextureSpec
 FAMILIES = ("textured", "nontextured", "corridor")
 VAL_INDEX_BASE = 500
 TEST_INDEX_BASE = 1000
+#: Val scenes from this index on show the val texture set (unseen in training, disjoint from test's).
+VAL_TEXTURE_BASE = 750
 SPLITS = ("train", "val", "test")
 #: Default split: 16 train + 6 test scenes across the families (the paper's scene counts), and 6
 #: validation scenes (2 per family) of their own.
@@ -216,6 +220,12 @@ def parse_scene_id(sid: str) -> tuple[str, int]:
 
 def split_of(index: int) -> str:
     return "test" if index >= TEST_INDEX_BASE else ("val" if index >= VAL_INDEX_BASE else "train")
+
+
+def texture_set_of(index: int) -> str:
+    """The texture set a scene's textured surfaces draw from (module docstring)."""
+    split = split_of(index)
+    return "val" if split == "val" and index >= VAL_TEXTURE_BASE else ("test" if split == "test" else "train")
 
 
 def default_scene_ids(split: str) -> list[str]:

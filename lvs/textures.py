@@ -1,7 +1,9 @@
 """Procedural textures (numpy only), deterministic from a seed.
 
-Two disjoint texture *sets*: the train set draws from one group of pattern generators and the test set
-from another, so held-out scenes never show a texture family seen in training. Every texture is layered
+Three disjoint texture *sets*: the train set draws from one group of pattern generators, the test set
+from another, and the val set (the val scenes of the texture-shift block, ``lvs.scenes.VAL_TEXTURE_BASE``)
+from a third, so held-out scenes never show a texture family seen in training, and choices made on val
+can see a texture shift without seeing the test's. Every texture is layered
 with multi-scale value noise so that surfaces carry fine detail for correspondence and feature matching.
 """
 
@@ -14,14 +16,15 @@ import numpy as np
 
 TRAIN_PATTERNS = ("stripes", "checker", "bricks", "blobs")
 TEST_PATTERNS = ("plaid", "dots", "waves", "marble")
-PATTERNS = {"train": TRAIN_PATTERNS, "test": TEST_PATTERNS}
+VAL_PATTERNS = ("hexes", "zigzag", "rings", "weave")
+PATTERNS = {"train": TRAIN_PATTERNS, "val": VAL_PATTERNS, "test": TEST_PATTERNS}
 
 
 @dataclass(frozen=True)
 class TextureSpec:
     """What a surface looks like. ``pattern == "plain"`` means a flat colour (no image)."""
 
-    texture_set: str  # "train", "test" or "plain"
+    texture_set: str  # "train", "val", "test" or "plain"
     pattern: str
     seed: int
     width: int
@@ -103,6 +106,32 @@ def _pattern(name: str, rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     if name == "marble":
         n = _fractal(rng, h, w, (32, 16, 6))
         return 0.5 + 0.5 * np.sin(xx / rng.uniform(6, 14) + 12 * n)
+    if name == "hexes":  # a honeycomb mosaic: hexagonal cells (two offset lattices), random shades
+        s = rng.uniform(7, 16)
+        gx, gy = s * np.sqrt(3), s * 3.0
+        ia, ja = np.round(xx / gx), np.round(yy / gy)
+        ib, jb = np.floor(xx / gx), np.floor(yy / gy)
+        da = np.hypot(xx - gx * ia, yy - gy * ja)
+        db = np.hypot(xx - gx * (ib + 0.5), yy - gy * (jb + 0.5))
+        shades = rng.random(4096)
+        ka = (ia * 73 + ja * 151).astype(np.int64) % 2048
+        kb = 2048 + (ib * 73 + jb * 151).astype(np.int64) % 2048
+        cell = np.where(da < db, shades[ka], shades[kb])
+        return np.where(np.abs(da - db) < 1.0, 0.0, 0.25 + 0.75 * (cell > 0.5))
+    if name == "zigzag":  # chevrons
+        px, py = rng.uniform(6, 16), rng.uniform(6, 16)
+        tri = np.abs((xx / px) % 2.0 - 1.0) * px * rng.uniform(0.5, 1.5)
+        return (((yy + tri) / py) % 1.0 < 0.5).astype(float)
+    if name == "rings":  # concentric rings around a few centres, the nearest centre wins
+        centres = rng.uniform(0, [w, h], size=(int(rng.integers(3, 7)), 2))
+        d = np.min(np.hypot(xx[..., None] - centres[:, 0], yy[..., None] - centres[:, 1]), axis=-1)
+        return (np.sin(2 * np.pi * d / rng.uniform(6, 14)) > 0).astype(float)
+    if name == "weave":  # basket weave: blocks of horizontal and vertical strands, alternating
+        b = int(rng.integers(12, 28))
+        n = int(rng.integers(3, 5))
+        horiz = ((xx // b + yy // b) % 2) == 0
+        along = np.where(horiz, yy, xx) % b
+        return np.where((along % (b / n)) < 0.7 * b / n, np.where(horiz, 0.9, 0.6), 0.0)
     raise ValueError(f"unknown pattern {name!r}")
 
 

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from lvs.scenes import FAMILIES, ROBOT_RADIUS, default_scene_ids, load_scene, make_scene
+from lvs.scenes import FAMILIES, ROBOT_RADIUS, VAL_TEXTURE_BASE, default_scene_ids, load_scene, make_scene, scene_id
+from lvs.textures import PATTERNS, TextureSpec, make_texture
 
 
 def test_default_split_sizes_and_disjoint_ids():
@@ -22,6 +23,24 @@ def test_val_scenes_have_their_own_layouts_and_the_train_textures():
     pat = lambda scenes: {b.texture.pattern for s in scenes for b in s.boxes if b.texture.pattern != "plain"}
     assert pat(split["val"]) and pat(split["val"]) <= pat(split["train"]) and not pat(split["val"]) & pat(split["test"])
     assert all(s.split == "val" for s in split["val"])
+
+
+def test_val_texture_block_shows_a_texture_set_of_its_own():
+    """Val scenes from VAL_TEXTURE_BASE on draw from the val texture set: pattern generators disjoint
+    from train's and test's, so a choice made there sees a texture shift without seeing the test's."""
+    assert len({p for v in PATTERNS.values() for p in v}) == sum(len(v) for v in PATTERNS.values())
+    block = [load_scene(scene_id(f, VAL_TEXTURE_BASE + i)) for i in range(2) for f in FAMILIES]
+    assert all(s.split == "val" for s in block)
+    sets = {b.texture.texture_set for s in block for b in s.boxes}
+    pats = {b.texture.pattern for s in block for b in s.boxes} - {"plain"}
+    assert sets == {"val", "plain"} and pats and pats <= set(PATTERNS["val"])
+    below = load_scene(scene_id("corridor", VAL_TEXTURE_BASE - 1))
+    assert {b.texture.texture_set for b in below.boxes} <= {"train", "plain"}
+    # every val generator draws a real pattern: two tones, not a flat tile, and deterministic
+    for p in PATTERNS["val"]:
+        spec = TextureSpec("val", p, 7, 64, 64, (0.6, 0.4, 0.3))
+        img = make_texture(spec)
+        assert img.shape == (64, 64, 3) and img.std() > 10 and (img == make_texture(spec)).all()
 
 
 def test_same_id_same_scene():

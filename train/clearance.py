@@ -19,7 +19,6 @@ most room. Run folder: ``config.json`` + ``model.safetensors``, ``checkpoints/``
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import math
 import sys
@@ -106,14 +105,13 @@ def frames(split: str, n: int, seed: int, resolution: int, desc: str | None = No
     rest, and the frames are those of an uninterrupted run)."""
     from tqdm import tqdm
 
-    from lvs.cache import build_chunked, cache_dir
+    from lvs.cache import build_chunked, cache_dir, locked
     from lvs.env import ServoNavEnv
     from lvs.scenes import ROBOT_RADIUS
 
     path = cache_dir() / "clearance" / f"{split}-{n}-s{seed}-{resolution}-v{FRAMES_VERSION}.npz"
     if path.exists():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng([seed, int(hashlib.sha1(split.encode()).hexdigest()[:8], 16)])
     env = ServoNavEnv(scenes=split, resolution=resolution)
     bar = tqdm(total=n, desc=desc or f"clearance frames ({split})", unit="frame", file=sys.stderr, dynamic_ncols=True)
@@ -128,8 +126,7 @@ def frames(split: str, n: int, seed: int, resolution: int, desc: str | None = No
             bar.update(1)
         return {"rgb": rgb, "free": free}
 
-    with open(path.with_suffix(".lock"), "w") as lock:  # two runs started together: one renders, the other waits
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with locked(path):  # two runs started together: one renders, the other waits
         try:
             if not path.exists():
                 build_chunked(path, n, chunk, rng, make, bar)

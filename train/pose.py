@@ -311,10 +311,7 @@ class PoseController:
         self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
         alpha, psi = self.last_pose = self.read(self.last_input)
         if self.filter is not None:
-            if getattr(self.filter, "uses_reading", False):  # eval.goalfilter.GoalMemory
-                self.filter.update(alpha, psi, self.last_rho, float(self.last_input[2].mean()))
-            else:
-                self.filter.update(alpha, psi)
+            self.filter.update(alpha, psi, self.last_rho, float(self.last_input[2].mean()))  # GoalFilter or GoalMemory
             alpha, psi = self.filter.estimate()
         action = self.steer(alpha, psi)
         if self.filter is not None:

@@ -18,14 +18,13 @@ poses evenly; a rollout's later frames mostly face the goal.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from lvs.cache import build_chunked, cache_dir, save_npz
+from lvs.cache import build_chunked, cache_dir, locked, save_npz
 
 CHUNK = 500
 PAIRS_VERSION = 1
@@ -48,9 +47,7 @@ def first_frames(split: str, n: int, seed: int, corr: Path, resolution: int, des
     path = cache_dir() / "pose-pairs" / f"{split}-{n}-s{seed}-{estimator_key(corr)}{kind}.npz"
     if path.exists():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_suffix(".lock"), "w") as lock:  # several seeds started together: one builds, the others wait
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with locked(path):  # several seeds started together: one builds, the others wait
         if not path.exists():
             _build(path, split, n, seed, corr, resolution, desc, chunk, inputs)
     return path
