@@ -113,18 +113,23 @@ def make_pbvs(method: str, seed: int = 0):
 POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default), "
                 "@odo or @odoSIGMA (fuse the episode's readings with the odometry, eval.goalfilter; SIGMA in deg, 6 by default), "
                 "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal), "
-                "@keepV (the same where the map's co-visible share is below V: the goal has left the view)")
+                "@keepV (the same where the map's co-visible share is below V: the goal has left the view), "
+                "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kbetaK][@turnDEG][@odo[SIGMA] | @commitR | @keepV]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
     odo = commit = keep = None
+    mirror = False
     for o in opts:
+        if o == "mirror":
+            mirror = True
+            continue
         if (mo := re.fullmatch(r"odo(\d+\.?\d*)?", o)) is not None:
             odo = float(mo.group(1) or 6.0)
             if odo <= 0:
@@ -151,6 +156,7 @@ def make_pose(method: str, resolution: int):
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
+    ctrl.mirror = mirror
     if odo is not None and (commit, keep) != (None, None):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if odo is not None:

@@ -288,15 +288,21 @@ class Estimator:
             self._goal_cache[mirrored] = self.net.encode(self.net.normalise(g))
         return self._goal_cache[mirrored]
 
-    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0, mirror: bool = False) -> np.ndarray:
+    def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0, mirror: bool = False, flip: bool = False) -> np.ndarray:
         """The (H, W, 3) float32 map current -> goal of one pair of uint8 RGB images; with ``fb`` > 0
         a match is kept only where the goal -> current estimate, read at its target, returns within
         ``fb`` px (``lvs.correspondence.forward_backward``; one more match, no more backbone passes).
         With ``mirror``, test-time mirror augmentation: the map is averaged with that of the pair
-        flipped left-right (``lvs.correspondence.mirror_average``; one more backbone pass)."""
+        flipped left-right (``lvs.correspondence.mirror_average``; one more backbone pass). With
+        ``flip``, the map of the pair flipped left-right, as estimated (the flipped goal's features
+        are kept beside the goal's)."""
         torch = self._torch
+        if flip and (mirror or fb > 0):
+            raise ValueError("flip is a plain estimate of the flipped pair: use it without mirror or fb")
+        if flip:
+            rgb = rgb[:, ::-1]
         with torch.inference_mode():
-            g = self._goal(goal_rgb)
+            g = self._goal(goal_rgb, mirrored=flip)
             c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
             self.last_output = self.net.match(c, g)  # the raw forward output (offsets, validity logit, match), for train.pose
             fwd = to_map(self.last_output, rgb.shape[0], self.threshold)[0]

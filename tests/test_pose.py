@@ -221,6 +221,41 @@ def test_pose_runs_joined_with_plus_read_as_one_averaged_regressor(pose_run, tmp
             make_controller(method, 128)
 
 
+def test_mirror_averages_the_reading_with_that_of_the_flipped_pair():
+    """``RUN@mirror`` on real renders with the shipped regressor: the flipped estimate is the
+    estimate of the flipped images (from the goal's kept features), the reading is the mean of the
+    two as an ensemble's, and the mirrored pair reads as the mirror image of the pair."""
+    import torch
+
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from train.pose import features
+
+    ctrl = make_controller("models/pose-128@mirror@kbeta-0.1", 128)
+    assert ctrl.mirror and ctrl.name.endswith("@mirror@kbeta-0.1") and not make_controller("models/pose-128", 128).mirror
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=3)
+    finally:
+        env.close()
+    rgb, goal = obs["rgb"], obs["goal_rgb"]
+    flip = lambda im: np.ascontiguousarray(im[:, ::-1])
+    est = ctrl.estimator
+    assert np.allclose(est.estimate(rgb, goal, flip=True), est.estimate(flip(rgb), flip(goal)), atol=1e-5)
+    _, x = features(est, rgb, goal)
+    _, xf = features(est, rgb, goal, flip=True)
+    (a, _), (af, _), (am, pm) = ctrl.read(x), ctrl.read(xf), ctrl.read(x, xf)
+    with torch.no_grad():
+        o, of = ctrl.net(x[None])[0], ctrl.net(xf[None])[0]
+    mean = (o + of * torch.tensor([-1.0, 1, -1, 1, 1])) / 2
+    assert math.isclose(am, math.atan2(mean[0], mean[1]), abs_tol=1e-5) and math.isclose(pm, math.atan2(mean[2], mean[3]), abs_tol=1e-5)
+    assert min(a, -af) - 1e-6 <= am <= max(a, -af) + 1e-6 and abs(a - -af) > 1e-4  # between the two, which differ
+    am2, pm2 = ctrl.read(xf, x)  # the flipped pair, mirror-augmented: the mirror image of the reading
+    assert math.isclose(am2, -am, abs_tol=1e-5) and math.isclose(pm2, -pm, abs_tol=1e-5)
+    ctrl.reset(None)
+    assert 0 <= ctrl.act(obs, {}) < 7 and ctrl.last_pose == (am, pm)
+
+
 def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> None:
     """A small CLI run with ``--pose-inputs inputs`` through one DAgger round: its pairs, cached under
     their own name, and its visited states have ``channels`` input channels."""

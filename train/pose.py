@@ -114,16 +114,17 @@ def images(rgb: np.ndarray, goal_rgb: np.ndarray):
     return Fn.avg_pool2d(x, x.shape[-1] // CELLS) / 255.0 - 0.5
 
 
-def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
-    """The estimator's map of one pair and what the regressor reads of it, ``(C, 32, 32)``."""
+def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map", flip: bool = False):
+    """The estimator's map of one pair and what the regressor reads of it, ``(C, 32, 32)``; with
+    ``flip``, of the pair flipped left-right (``RUN@mirror``)."""
     import torch
 
-    cmap = estimator.estimate(rgb, goal_rgb)
+    cmap = estimator.estimate(rgb, goal_rgb, flip=flip)
     x = pooled(cmap[None])
     if inputs == "native":
         x = torch.cat([x, native(estimator.last_output, cmap.shape[0])], 1)
     elif inputs == "rgb":
-        x = torch.cat([x, images(rgb, goal_rgb)], 1)
+        x = torch.cat([x, images(rgb[:, ::-1], goal_rgb[:, ::-1]) if flip else images(rgb, goal_rgb)], 1)
     return cmap, x[0]
 
 
@@ -257,6 +258,7 @@ class PoseController:
         self.last_rho: float | None = None  # and the distance
         self.last_input = None  # and what it was read from
         self.filter = None  # RUN@odo: a goal filter (eval.goalfilter.GoalFilter) fusing the readings with the odometry
+        self.mirror = False  # RUN@mirror: each reading averaged with that of the pair flipped left-right
         self._values = np.zeros(len(HEADING_OFFSETS), np.float32)
         self._cmap = None
 
@@ -293,13 +295,18 @@ class PoseController:
         if self.filter is not None:
             self.filter.reset()
 
-    def read(self, x) -> tuple[float, float]:
+    def read(self, x, flipped=None) -> tuple[float, float]:
         """``(alpha, psi)`` the regressor reads from its ``(C, 32, 32)`` input (:func:`features`);
-        its distance ``rho`` is kept in ``last_rho``."""
+        its distance ``rho`` is kept in ``last_rho``. With ``flipped``, the input of the pair flipped
+        left-right: its reading, mirrored back (the sines of alpha and psi negated), is averaged
+        with the first as an ensemble's members are (:func:`ensemble`)."""
         import torch
 
         with torch.no_grad():
-            out = self.net(x[None])
+            out = self.net(x[None] if flipped is None else torch.stack([x, flipped]))
+        if flipped is not None:
+            out = out * out.new_tensor([[1, 1, 1, 1, 1], [-1, 1, -1, 1, 1]])
+            out = out.mean(0, keepdim=True)
         a, p = angles(out)
         self.last_rho = float(torch.exp(out[0, 4]))
         return float(a[0]), float(p[0])
@@ -308,8 +315,10 @@ class PoseController:
         if observation["rgb"].shape[0] != self.resolution:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
-        self._cmap, self.last_input = features(self.estimator, observation["rgb"], observation["goal_rgb"], self.cfg.inputs)
-        alpha, psi = self.last_pose = self.read(self.last_input)
+        rgb, goal = observation["rgb"], observation["goal_rgb"]
+        flipped = features(self.estimator, rgb, goal, self.cfg.inputs, flip=True)[1] if self.mirror else None
+        self._cmap, self.last_input = features(self.estimator, rgb, goal, self.cfg.inputs)
+        alpha, psi = self.last_pose = self.read(self.last_input, flipped)
         if self.filter is not None:
             self.filter.update(alpha, psi, self.last_rho, float(self.last_input[2].mean()))  # GoalFilter or GoalMemory
             alpha, psi = self.filter.estimate()
