@@ -206,7 +206,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors, per servo step; and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step; and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -285,6 +285,9 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         ens = PoseController(ensemble([build_pose(PoseConfig(resolution=resolution)).eval() for _ in range(3)]), estimator=est)
         ens_safe = SafeController(ens, safe.net, clear=2.0)  # 3 regressors as one (RUN+RUN+RUN), guarded
         out["servo_step_ms_estimator_plus_pose_ensemble3_safe"] = round(
+            median_ms(lambda: ens_safe.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        ens.mirror = True  # ...and each reading averaged with the flipped pair's (RUN+RUN+RUN@mirror)
+        out["servo_step_ms_estimator_plus_pose_ensemble3_mirror_safe"] = round(
             median_ms(lambda: ens_safe.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         native = PoseController(build_pose(PoseConfig(resolution=resolution, inputs="native")).eval(), estimator=est)  # --pose-inputs native
         out["servo_step_ms_estimator_plus_pose_native"] = round(
