@@ -91,7 +91,7 @@ def datagen(
     shard_size: Annotated[int, typer.Option(help="Episodes per shard (the unit of resume and of parallel work).")] = 10,
     max_steps: Annotated[int, typer.Option(help="Episode step limit.")] = 50,
     scene: Annotated[
-        Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes.")
+        Optional[list[str]], typer.Option(help="Scene id (repeatable). Default: the split's default scenes. Val scenes from index 750 on (e.g. textured_0750) show a val texture set of their own, unseen in training and disjoint from test's.")
     ] = None,
     goal: Annotated[str, typer.Option(help="view (the goal is a whole view), object (a furniture piece's crop: the goal view black outside its box, the map restricted to it; textured scenes only) or mixed (half object goals where a scene has furniture).")] = "view",
     crop_share: Annotated[Optional[float], typer.Option(help="With --goal mixed: the share of episodes with a crop goal, each on a furnished scene drawn at random (the others: view goals on any scene). Default: half of the episodes on the furnished scenes, the scenes in turn.")] = None,
