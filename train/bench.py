@@ -286,7 +286,11 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         ens_safe = SafeController(ens, safe.net, clear=2.0)  # 3 regressors as one (RUN+RUN+RUN), guarded
         out["servo_step_ms_estimator_plus_pose_ensemble3_safe"] = round(
             median_ms(lambda: ens_safe.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
-        ens.mirror = True  # ...and each reading averaged with the flipped pair's (RUN+RUN+RUN@mirror)
+        pose.mirror = True  # one regressor, each reading averaged with the flipped pair's (RUN@mirror), guarded
+        out["servo_step_ms_estimator_plus_pose_mirror_safe"] = round(
+            median_ms(lambda: safe.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        pose.mirror = False
+        ens.mirror = True  # ...and the ensemble's (RUN+RUN+RUN@mirror)
         out["servo_step_ms_estimator_plus_pose_ensemble3_mirror_safe"] = round(
             median_ms(lambda: ens_safe.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         native = PoseController(build_pose(PoseConfig(resolution=resolution, inputs="native")).eval(), estimator=est)  # --pose-inputs native
