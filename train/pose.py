@@ -37,6 +37,8 @@ CELLS = 32
 INPUTS = {"map": 3, "native": 7, "rgb": 9}
 #: the channels holding horizontal offsets (negated by a left-right mirror), by the number of input channels
 DU_CHANNELS = {3: (0,), 7: (0, 3), 9: (0,)}
+#: a left-right mirror's effect on the regressor's 5 outputs / targets (sin / cos of alpha and psi, log rho)
+OUTPUT_MIRROR = (-1.0, 1.0, -1.0, 1.0, 1.0)
 #: the first channels of the current and goal images with ``inputs="rgb"``
 RGB_CHANNELS = (3, 6)
 
@@ -146,11 +148,10 @@ def angles(out) -> tuple[np.ndarray, np.ndarray]:
 
 def mirrored(x, y):
     """A left-right mirror of the regressor's inputs and their targets: u flipped, du, alpha and psi negated."""
-    x, y = x.flip(-1).clone(), y.clone()
+    x = x.flip(-1).clone()
     for c in DU_CHANNELS[x.shape[1]]:
         x[:, c] = -x[:, c]
-    y[:, 0], y[:, 2] = -y[:, 0], -y[:, 2]
-    return x, y
+    return x, y * y.new_tensor(OUTPUT_MIRROR)
 
 
 def recoloured(x, perms):
@@ -305,8 +306,7 @@ class PoseController:
         with torch.no_grad():
             out = self.net(x[None] if flipped is None else torch.stack([x, flipped]))
         if flipped is not None:
-            out = out * out.new_tensor([[1, 1, 1, 1, 1], [-1, 1, -1, 1, 1]])
-            out = out.mean(0, keepdim=True)
+            out = (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
         a, p = angles(out)
         self.last_rho = float(torch.exp(out[0, 4]))
         return float(a[0]), float(p[0])
