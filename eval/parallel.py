@@ -59,6 +59,10 @@ def run_ray(cfg, jobs: list[tuple[str, str, float]], n: int, video_dir: Path) ->
         token = visibility_token(folder)
         progress = ray.remote(num_cpus=0)(Progress).remote()
         task = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_chunk_task)
+        if cfg.compile:  # the workers' estimators compile too (lvs eval --compile)
+            from lvs.proc import COMPILE_ENV
+
+            task = task.options(runtime_env={"env_vars": {COMPILE_ENV: "1"}})
         bar = tqdm(total=n * len(jobs), desc=f"eval {len(jobs)} methods on ray", unit="ep", file=sys.stderr,
                    dynamic_ncols=True)
         seen = set()

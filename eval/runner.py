@@ -35,6 +35,7 @@ class EvalConfig:
     backend: str = "local"  # local (this process) | ray (chunks of one method's episodes as Ray tasks)
     ray_address: str | None = None
     workers: int = 1  # CPUs of the local Ray instance (--backend ray without --ray-address)
+    compile: bool = False  # the servo networks through torch.compile (lvs.proc.COMPILE_ENV)
 
     def __post_init__(self):
         self.dataset, self.out = Path(self.dataset), Path(self.out)
@@ -64,7 +65,23 @@ def _check_out(cfg: EvalConfig) -> None:
 
 
 def run(cfg: EvalConfig) -> dict:
-    """Evaluate every method; write the outputs; return the results dict."""
+    """Evaluate every method; write the outputs; return the results dict. With ``cfg.compile``
+    every servo network made for it (here and in Ray workers) runs through torch.compile."""
+    from lvs.proc import COMPILE_ENV
+
+    before = os.environ.get(COMPILE_ENV)
+    if cfg.compile:
+        os.environ[COMPILE_ENV] = "1"
+    try:
+        return _run(cfg)
+    finally:
+        if before is None:
+            os.environ.pop(COMPILE_ENV, None)
+        else:
+            os.environ[COMPILE_ENV] = before
+
+
+def _run(cfg: EvalConfig) -> dict:
     from lvs.backend import check_backend
 
     check_backend(cfg.backend, cfg.ray_address)
@@ -96,7 +113,8 @@ def run(cfg: EvalConfig) -> dict:
         names.append(n if n not in names else f"{n}#{len(names)}")
     _check_out(cfg)
     results = {"methods": {}, "split": eset.split, "seed": cfg.seed, "dataset": str(cfg.dataset),
-               "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite}
+               "dataset_id": dataset_id(cfg.dataset), "resolution": res, "episodes": len(episodes), "suite": cfg.suite,
+               "compile": cfg.compile}
     jobs = [(m, n, det) for m, n, (_, det) in zip(cfg.methods, names, noise)]
     tmp_videos = cfg.out.parent / f".{cfg.out.name}.videos-tmp"  # beside --out (which may hold old results until the end)
     if cfg.backend == "ray":

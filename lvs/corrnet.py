@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -253,10 +254,15 @@ def read_config(run: Path, what: str = "correspondence run") -> dict:
 
 class Estimator:
     """A trained estimator, ready to servo: ``estimate(rgb, goal_rgb)`` gives the H x W x 3 map.
-    The goal image's backbone features are kept until a new goal image arrives."""
+    The goal image's backbone features are kept until a new goal image arrives.
+
+    With ``compile`` (by default ``lvs.proc.compile_default()``, i.e. ``lvs eval --compile``), the
+    batch-1 backbone and match of ``estimate`` run through ``torch.compile`` (``lvs.proc.compiled``;
+    the cost volume's 49 products and the attention's small ops fused), compiled here on a blank
+    pair; the maps differ from eager ones only by float rounding (~1e-4 px)."""
 
     def __init__(self, run: Path, resolution: int | None = None, device: str = "cpu", what: str = "correspondence run",
-                 threshold: float = 0.5):
+                 threshold: float = 0.5, compile: bool | None = None):
         import torch
         from safetensors.torch import load_file
 
@@ -277,6 +283,17 @@ class Estimator:
         self._goal_cache: dict = {}  # the goal image's features (and its mirror's), until a new goal arrives
         self.last_output: dict | None = None  # CorrNet.match's output of the last estimate()
         self._torch = torch
+        from lvs.proc import compile_default, compiled
+
+        self.compiled = compile_default() if compile is None else bool(compile)
+        self._encode, self._match = self.net.encode, self.net.match
+        if self.compiled:
+            print(f"compiling the estimator {self.run} (torch.compile, once per process) ...", file=sys.stderr, flush=True)
+            blank = torch.zeros(1, 3, self.cfg.resolution, self.cfg.resolution, device=device)
+            self._encode = compiled(self.net.encode, blank, what=f"the estimator {self.run}")
+            with torch.inference_mode():
+                f = self._encode(blank)
+            self._match = compiled(self.net.match, f, f, what=f"the estimator {self.run}")
 
     def _goal(self, goal_rgb: np.ndarray, mirrored: bool = False):
         key = (goal_rgb.shape, hash(goal_rgb.tobytes()))
@@ -285,7 +302,7 @@ class Estimator:
         if mirrored not in self._goal_cache:
             img = goal_rgb[:, ::-1] if mirrored else goal_rgb
             g = self._torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
-            self._goal_cache[mirrored] = self.net.encode(self.net.normalise(g))
+            self._goal_cache[mirrored] = self._encode(self.net.normalise(g))
         return self._goal_cache[mirrored]
 
     def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0, mirror: bool = False, flip: bool = False) -> np.ndarray:
@@ -303,14 +320,14 @@ class Estimator:
             rgb = rgb[:, ::-1]
         with torch.inference_mode():
             g = self._goal(goal_rgb, mirrored=flip)
-            c = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
-            self.last_output = self.net.match(c, g)  # the raw forward output (offsets, validity logit, match), for train.pose
+            c = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
+            self.last_output = self._match(c, g)  # the raw forward output (offsets, validity logit, match), for train.pose
             fwd = to_map(self.last_output, rgb.shape[0], self.threshold)[0]
             if mirror:
-                cm = self.net.encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1]))[None].to(self.device)))
-                mirrored = to_map(self.net.match(cm, self._goal(goal_rgb, mirrored=True)), rgb.shape[0], self.threshold)[0]
+                cm = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1]))[None].to(self.device)))
+                mirrored = to_map(self._match(cm, self._goal(goal_rgb, mirrored=True)), rgb.shape[0], self.threshold)[0]
             if fb > 0:
-                bwd = to_map(self.net.match(g, c), rgb.shape[0], self.threshold)[0]
+                bwd = to_map(self._match(g, c), rgb.shape[0], self.threshold)[0]
         from lvs.correspondence import forward_backward, mirror_average
 
         if mirror:

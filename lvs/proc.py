@@ -30,6 +30,37 @@ def use_servo_threads() -> int:
     return before
 
 
+COMPILE_ENV = "LVS_COMPILE"
+"""Set to 1 (``lvs eval --compile`` does, for its workers too) and the servo's networks made after
+(the learned estimator, the pose regressor, the clearance check) run through ``torch.compile``."""
+
+
+def compile_default() -> bool:
+    """Whether servo networks compile when not told (the ``LVS_COMPILE`` environment variable)."""
+    import os
+
+    return os.environ.get(COMPILE_ENV, "") == "1"
+
+
+def compiled(fn, *example, what: str):
+    """``fn`` (a module or a method) through ``torch.compile`` (TorchInductor: its small batch-1 ops
+    fused into C++ kernels), compiled now on ``example`` so that the cost (seconds to a minute, less
+    once TorchInductor's on-disk cache holds the kernels) is paid here and not in an episode. Its
+    outputs equal eager ones up to float rounding. A UserError if it cannot compile."""
+    import torch
+
+    from lvs.errors import UserError
+
+    fast = torch.compile(fn, dynamic=False)
+    try:
+        with torch.inference_mode():
+            fast(*example)
+    except Exception as e:  # no C++ compiler, an unsupported platform
+        raise UserError(f"torch.compile of {what} failed ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "
+                        f"run without --compile (unset {COMPILE_ENV}), or install a C++ compiler for TorchInductor") from None
+    return fast
+
+
 CORE_SHARE_ENV = "LVS_CORE_SHARE"  # a folder of lock files, one per running job (lvs reproduce's OUT/.steps)
 
 

@@ -244,3 +244,42 @@ def test_the_match_term_trains_the_global_match_and_the_dustbin(tiny_datasets):
     assert np.mean(nll[-5:]) < 0.7 * np.mean(nll[:3])
     # runs saved before the dustbin existed load without one
     assert CorrConfig.from_dict({"resolution": 64}).dustbin is False
+
+
+@pytest.mark.slow
+def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_run, tiny_datasets, tmp_path, monkeypatch):
+    """torch.compile of the servo's networks (``lvs eval --compile``): the estimator's maps equal eager
+    ones up to float rounding (plain, cached-goal and flipped estimates); a guarded pose servo picks
+    the same actions; the eval records the option."""
+    data = TrainData.load(tiny_datasets[0])
+    eager, fast = Estimator(corr_run, data.resolution), Estimator(corr_run, data.resolution, compile=True)
+    assert fast.compiled and not eager.compiled
+    rgb, goal = data.rgb[:3], data.goal_rgb[data.goal_of[:3]]
+    for flip in (False, True):
+        a = np.stack([eager.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
+        b = np.stack([fast.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
+        same = a[..., 2] == b[..., 2]
+        assert same.mean() > 0.999  # a pixel exactly at the validity threshold may flip
+        np.testing.assert_allclose(b[..., :2][same], a[..., :2][same], atol=1e-2)
+    # the pose regressor and the clearance check compile under LVS_COMPILE, and act as eager ones do
+    from lvs.proc import COMPILE_ENV
+    from train.clearance import ClearanceModel, SafeController, build as build_clearance
+    from train.pose import PoseConfig, PoseController, build as build_pose
+
+    torch.manual_seed(0)
+    net, guard = build_pose(PoseConfig(resolution=data.resolution)).eval(), build_clearance(ClearanceModel(resolution=data.resolution)).eval()
+    slow_ctrl = SafeController(PoseController(net, estimator=eager), guard, clear=1.0)
+    monkeypatch.setenv(COMPILE_ENV, "1")
+    fast_ctrl = SafeController(PoseController(net, estimator=fast), guard, clear=1.0)
+    monkeypatch.delenv(COMPILE_ENV)
+    assert fast_ctrl._forward is not guard and fast_ctrl.inner._forward is not net
+    for r, g in zip(rgb, goal):
+        acts = [c.act({"rgb": r, "goal_rgb": g}, {}) for c in (slow_ctrl, fast_ctrl)]
+        assert acts[0] == acts[1]
+        np.testing.assert_allclose(fast_ctrl.last_free, slow_ctrl.last_free, atol=1e-4)
+        np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
+    _, test = tiny_datasets
+    out = tmp_path / "ev"
+    r = cli("eval", "--dataset", test, "--out", out, "--episodes", 1, "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "results.json").read_text())["compile"] is True and "compiling the estimator" in r.stderr

@@ -3,6 +3,7 @@ ms per training step (forward + backward + Adam) of every model at 128x128 and 2
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -206,7 +207,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step; and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the estimator compiled (``lvs eval --compile``, ``compile_s`` the compile's time); and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -216,7 +217,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     import torch
 
     from lvs.corrnet import CorrConfig, Estimator, build
-    from lvs.proc import use_servo_threads
+    from lvs.proc import COMPILE_ENV, use_servo_threads
     from lvs.scenes import default_scene_ids
     from train.configs import FinetuneConfig, ModelConfig
     from train.corrtrain import CorrTrainConfig, loss_terms
@@ -296,6 +297,20 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         native = PoseController(build_pose(PoseConfig(resolution=resolution, inputs="native")).eval(), estimator=est)  # --pose-inputs native
         out["servo_step_ms_estimator_plus_pose_native"] = round(
             median_ms(lambda: native.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        os.environ[COMPILE_ENV] = "1"  # lvs eval --compile: the estimator, the regressors and the clearance net compiled
+        try:
+            t0 = time.perf_counter()
+            fast = Estimator(Path(tmp), resolution)
+            out["compile_s"] = round(time.perf_counter() - t0, 1)  # the estimator's
+            fpose = PoseController(pose.net, estimator=fast)
+            steps = {"pose": fpose, "pose_safe": SafeController(fpose, safe.net, clear=2.0),
+                     "pose_ensemble3_safe": SafeController(PoseController(ens.net, estimator=fast), safe.net, clear=2.0)}
+        finally:
+            os.environ.pop(COMPILE_ENV)
+        out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
+        for key, ctrl in steps.items():  # the same steps as above, compiled
+            out[f"servo_step_ms_estimator_plus_{key}_compiled"] = round(
+                median_ms(lambda: ctrl.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         torch.set_num_threads(threads)
         out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures

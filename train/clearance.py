@@ -285,7 +285,14 @@ class SafeController:
     the action nearest in heading with that much room, or the roomiest if none has."""
 
     def __init__(self, inner, net, clear: float = 0.2, name: str | None = None):
+        from lvs.proc import compile_default, compiled
+
         self.inner, self.net, self.clear = inner, net, float(clear)
+        self._forward = net  # through torch.compile under lvs eval --compile
+        if compile_default():
+            import torch
+
+            self._forward = compiled(net, torch.zeros(1, 3, SIDE, SIDE), what="the clearance check")
         self.name = name or f"{inner.name}@safe"
         self.last_free: np.ndarray | None = None
         self.overrides = 0  # steps where the action was changed, since construction
@@ -309,7 +316,7 @@ class SafeController:
         if isinstance(action, Motion) or int(action) == STOP:
             return action
         with torch.no_grad():
-            self.last_free = free = self.net(self.net.tensor(pool(observation["rgb"])[None]))[0].numpy()
+            self.last_free = free = self._forward(self.net.tensor(pool(observation["rgb"])[None]))[0].numpy()
         if free[action] >= self.clear:
             return action
         off = np.asarray(HEADING_OFFSETS)

@@ -251,9 +251,15 @@ class PoseController:
 
     def __init__(self, net, estimator=None, k_beta: float = K_BETA, max_turn: float = MAX_TURN, name: str = "pose"):
         from lvs.corrnet import Estimator
+        from lvs.proc import compile_default, compiled
 
         self.net, self.cfg = net, net.cfg
         self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")  # corr as recorded
+        self._forward = net  # through torch.compile under lvs eval --compile (lvs.proc.compiled)
+        if compile_default():
+            import torch
+
+            self._forward = compiled(net, torch.zeros(1, INPUTS[self.cfg.inputs], CELLS, CELLS), what="the pose regressor")
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
         self.last_rho: float | None = None  # and the distance
@@ -304,7 +310,7 @@ class PoseController:
         import torch
 
         with torch.no_grad():
-            out = self.net(x[None] if flipped is None else torch.stack([x, flipped]))
+            out = self._forward(x[None] if flipped is None else torch.stack([x, flipped]))
         if flipped is not None:
             out = (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
         a, p = angles(out)
