@@ -283,3 +283,16 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
     r = cli("eval", "--dataset", test, "--out", out, "--episodes", 1, "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "results.json").read_text())["compile"] is True and "compiling the estimator" in r.stderr
+
+
+def test_compile_without_a_cpp_compiler_is_one_line_and_exit_2(corr_run, tiny_datasets, tmp_path):
+    import os
+
+    _, test = tiny_datasets
+    env = {**os.environ, "CXX": str(tmp_path / "no-such-g++"), "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+    r = subprocess.run([sys.executable, "-m", "lvs.cli.app", "eval", "--dataset", str(test), "--out", str(tmp_path / "ev"),
+                        "--episodes", "1", "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth"],
+                       capture_output=True, text=True, env=env)
+    errors = [line for line in r.stderr.splitlines() if line.startswith("lvs: error")]
+    assert r.returncode == 2 and len(errors) == 1 and "--compile" in errors[0] and "C++ compiler" in errors[0], r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "ev").exists()
