@@ -303,8 +303,11 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             fast = Estimator(Path(tmp), resolution)
             out["compile_s"] = round(time.perf_counter() - t0, 1)  # the estimator's
             fpose = PoseController(pose.net, estimator=fast)
+            fmirror = PoseController(pose.net, estimator=fast)
+            fmirror.mirror = True  # its regressor compiles for the pair of readings at its first step, in median_ms's warm-up
             steps = {"pose": fpose, "pose_safe": SafeController(fpose, safe.net, clear=2.0),
-                     "pose_ensemble3_safe": SafeController(PoseController(ens.net, estimator=fast), safe.net, clear=2.0)}
+                     "pose_ensemble3_safe": SafeController(PoseController(ens.net, estimator=fast), safe.net, clear=2.0),
+                     "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0)}
         finally:
             os.environ.pop(COMPILE_ENV)
         out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
