@@ -207,7 +207,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the estimator compiled (``lvs eval --compile``, ``compile_s`` the compile's time); and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time); and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -297,6 +297,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         native = PoseController(build_pose(PoseConfig(resolution=resolution, inputs="native")).eval(), estimator=est)  # --pose-inputs native
         out["servo_step_ms_estimator_plus_pose_native"] = round(
             median_ms(lambda: native.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        before = os.environ.get(COMPILE_ENV)
         os.environ[COMPILE_ENV] = "1"  # lvs eval --compile: the estimator, the regressors and the clearance net compiled
         try:
             t0 = time.perf_counter()
@@ -309,7 +310,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
                      "pose_ensemble3_safe": SafeController(PoseController(ens.net, estimator=fast), safe.net, clear=2.0),
                      "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0)}
         finally:
-            os.environ.pop(COMPILE_ENV)
+            os.environ.pop(COMPILE_ENV) if before is None else os.environ.update({COMPILE_ENV: before})
         out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
         for key, ctrl in steps.items():  # the same steps as above, compiled
             out[f"servo_step_ms_estimator_plus_{key}_compiled"] = round(
