@@ -355,3 +355,34 @@ def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
     assert ctrl.filter.updates == 0
     with pytest.raises(UserError, match="sigma must be positive"):
         make_controller(f"{pose_run}@odo0", 128)
+
+
+def test_every_shipped_pose_regressor_loads_with_the_estimator_it_was_trained_on():
+    """Each ``models/pose-128*`` folder names its estimator relative to itself (``../corr-128-…``),
+    that estimator's weights are the ones the run was trained on (``identity.estimator``, the hash
+    of its files), and the folder drives as an ``lvs eval`` method on a real render."""
+    from pathlib import Path
+
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from lvs.geometry import NUM_ACTIONS
+    from train.posedata import estimator_key
+
+    root = Path(__file__).resolve().parents[1]
+    runs = sorted((root / "models").glob("pose-128*"))
+    assert {"pose-128", "pose-128-s6", "pose-128-ft3-s0", "pose-128-ft3-s2"} <= {r.name for r in runs}
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=5)
+    finally:
+        env.close()
+    for run in runs:
+        cfg = json.loads((run / "config.json").read_text())
+        corr = cfg["model"]["corr"]
+        assert corr.startswith("../corr-128"), (run.name, corr)
+        trained_on = root / cfg["identity"]["corr"]
+        assert (run / corr).resolve() == trained_on.resolve(), run.name
+        assert estimator_key(trained_on) == cfg["identity"]["estimator"], f"{run.name}: its estimator was retrained since"
+        ctrl = make_controller(str(run.relative_to(root)), 128)
+        assert Path(ctrl.estimator.run).resolve() == trained_on.resolve()
+        assert ctrl.act(obs, {}) in range(NUM_ACTIONS), run.name
