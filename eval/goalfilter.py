@@ -129,12 +129,19 @@ class GoalMemory:
 
     Each trusted reading places the goal in the odometry frame (the current pose, then the predicted
     ``rho`` along ``alpha``); on an untrusted one the robot steers toward the mean of the last ``k``
-    placements instead of the reading (the first reading is placed whatever it says)."""
+    placements instead of the reading (the first reading is placed whatever it says).
 
-    def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None):
-        if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)):
-            raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, and k >= 1; got {commit}, {keep}, {k}")
-        self.commit, self.keep, self.k = commit, keep, int(k)
+    - ``reach`` (``@reachR``): a placement the robot has come within ``reach`` m of without
+      succeeding is spent. Where the goal never shows (a co-visible share below ``keep`` all along),
+      the robot would otherwise drive to the first reading's placement and circle it until the
+      episode times out (16 of the 47 val timeouts of session 37's ensemble). Instead the memory is
+      cleared and the current reading is followed and placed, as the first one is."""
+
+    def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None, reach: float | None = None):
+        if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)
+                and (reach is None or reach > 0)):
+            raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, k >= 1 and reach > 0; got {commit}, {keep}, {k}, {reach}")
+        self.commit, self.keep, self.k, self.reach = commit, keep, int(k), reach
         self.reset()
 
     def reset(self) -> None:
@@ -151,6 +158,8 @@ class GoalMemory:
         self.reading = (alpha, psi)
         doubt = ((self.commit is not None and rho is not None and rho < self.commit)
                  or (self.keep is not None and valid is not None and valid < self.keep))
+        if doubt and self.points and self.reach is not None and math.dist(self._placed()[:2], (x, y)) < self.reach:
+            self.points.clear()  # the robot is where the memory put the goal, and the goal is not there: spent
         self.committed = doubt and bool(self.points)
         if not self.committed and rho is not None:
             self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi))
@@ -161,7 +170,10 @@ class GoalMemory:
         if not self.committed:
             return self.reading
         x, y, th = self.pose
-        pts = np.asarray(self.points[-self.k :])
-        gx, gy = pts[:, 0].mean(), pts[:, 1].mean()
-        g_th = math.atan2(np.sin(pts[:, 2]).mean(), np.cos(pts[:, 2]).mean())
+        gx, gy, g_th = self._placed()
         return wrap(math.atan2(gy - y, gx - x) - th), wrap(g_th - th)
+
+    def _placed(self) -> tuple[float, float, float]:
+        """The goal pose the memory steers to: the mean of the last ``k`` placements."""
+        pts = np.asarray(self.points[-self.k :])
+        return float(pts[:, 0].mean()), float(pts[:, 1].mean()), math.atan2(np.sin(pts[:, 2]).mean(), np.cos(pts[:, 2]).mean())

@@ -114,17 +114,18 @@ POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG 
                 "@odo or @odoSIGMA (fuse the episode's readings with the odometry, eval.goalfilter; SIGMA in deg, 6 by default), "
                 "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal), "
                 "@keepV (the same where the map's co-visible share is below V: the goal has left the view), "
+                "@reachR (with @commit / @keep: a placement come within R m of is spent, and the reading is followed again), "
                 "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
-    odo = commit = keep = None
+    odo = commit = keep = reach = None
     mirror = False
     for o in opts:
         if o == "mirror":
@@ -145,6 +146,11 @@ def make_pose(method: str, resolution: int):
             if not 0 < keep < 1:
                 raise UserError(f"@keep's co-visible share must be in (0, 1) in {method!r}, e.g. @keep0.1")
             continue
+        if (mo := re.fullmatch(r"reach(\d+\.?\d*|\.\d+)", o)) is not None:
+            reach = float(mo.group(1))
+            if reach <= 0:
+                raise UserError(f"@reach's distance must be positive in {method!r}, e.g. @reach0.2")
+            continue
         m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown pose-regressor option @{o} in {method!r}; use {POSE_OPTIONS}")
@@ -159,6 +165,8 @@ def make_pose(method: str, resolution: int):
     ctrl.mirror = mirror
     if odo is not None and (commit, keep) != (None, None):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
+    if reach is not None and (commit, keep) == (None, None):
+        raise UserError(f"@reach in {method!r} spends the odometry memory's placements; add @keepV or @commitR")
     if odo is not None:
         from eval.goalfilter import GoalFilter
 
@@ -166,7 +174,7 @@ def make_pose(method: str, resolution: int):
     if (commit, keep) != (None, None):
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit, keep=keep)
+        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach)
     return ctrl
 
 

@@ -133,6 +133,33 @@ def test_memory_steers_by_the_placed_goal_where_the_map_sees_little_of_the_goal(
         GoalMemory(keep=1.5)
 
 
+def test_memory_spends_a_placement_the_robot_has_reached():
+    """``@reachR``: where the goal never shows, the robot drives to the first reading's placement;
+    there the memory is cleared and the current reading is followed and placed (without ``reach``
+    it keeps steering to the spent point, which makes the robot circle it)."""
+    from eval.goalfilter import GoalMemory
+
+    for reach in (None, 0.05):
+        mem = GoalMemory(keep=0.2, k=3, reach=reach)
+        mem.update(0.0, 0.0, 0.3, 0.05)  # the first reading: placed 0.3 m ahead whatever its share
+        for _ in range(2):  # doubted readings: the robot dead-reckons toward the placement
+            mem.move(0.1, 0.0)
+            mem.update(1.0, 0.0, 2.0, 0.05)
+            assert mem.committed and mem.estimate()[0] == pytest.approx(0.0, abs=1e-9)
+        mem.move(0.1, 0.0)  # 0.3 m driven: the robot stands on the placement
+        mem.update(1.0, 0.2, 2.0, 0.05)
+        if reach is None:
+            assert mem.committed and len(mem.points) == 1
+        else:  # spent: the reading leads and is the only placement
+            assert not mem.committed and mem.estimate() == (1.0, 0.2) and len(mem.points) == 1
+            assert mem.points[0][:2] == pytest.approx((0.3 + 2.0 * math.cos(1.0), 2.0 * math.sin(1.0)))
+            mem.move(0.1, 0.0)
+            mem.update(-1.0, 0.0, 2.0, 0.05)  # doubted again: steered to the new placement, not the reading
+            assert mem.committed and mem.estimate()[0] > 0.5
+    with pytest.raises(ValueError):
+        GoalMemory(keep=0.2, reach=0.0)
+
+
 def test_pose_keep_doubts_exactly_the_steps_whose_map_sees_little_of_the_goal():
     """``models/pose-128@keep0.3`` on a real episode (the shipped regressor and estimator, real
     renders): the memory takes over on the steps, after the first, whose estimated map has a

@@ -155,7 +155,8 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not (tmp_path / "bad").exists()
     for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45"),
-                        (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one")):
+                        (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one"),
+                        (f"{pose_run}@reach0.2", "add @keepV or @commitR"), (f"{pose_run}@keep0.2@reach0", "@reach's distance must be positive")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
     with pytest.raises(UserError, match="reads 128x128"):
