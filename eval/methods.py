@@ -110,7 +110,7 @@ def make_pbvs(method: str, seed: int = 0):
     return ctrl
 
 
-POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default), "
+POSE_OPTIONS = ("@kalphaK (the unicycle law's K_alpha, 1 by default), @kbetaK (its K_beta, -0.3 by default), @turnDEG (largest turn per step, 45 by default), "
                 "@odo or @odoSIGMA (fuse the episode's readings with the odometry, eval.goalfilter; SIGMA in deg, 6 by default), "
                 "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal), "
                 "@keepV (the same where the map's co-visible share is below V: the goal has left the view), "
@@ -119,14 +119,14 @@ POSE_OPTIONS = ("@kbetaK (the unicycle law's K_beta, -0.3 by default), @turnDEG 
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
     odo = commit = keep = reach = None
-    mirror = False
+    mirror, k_alpha = False, None
     for o in opts:
         if o == "mirror":
             mirror = True
@@ -151,6 +151,11 @@ def make_pose(method: str, resolution: int):
             if reach <= 0:
                 raise UserError(f"@reach's distance must be positive in {method!r}, e.g. @reach0.2")
             continue
+        if (mo := re.fullmatch(r"kalpha(\d+\.?\d*|\.\d+)", o)) is not None:
+            k_alpha = float(mo.group(1))
+            if k_alpha <= 0:
+                raise UserError(f"@kalpha must be positive in {method!r}, e.g. @kalpha1.5")
+            continue
         m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
             raise UserError(f"unknown pose-regressor option @{o} in {method!r}; use {POSE_OPTIONS}")
@@ -163,6 +168,8 @@ def make_pose(method: str, resolution: int):
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
     ctrl.mirror = mirror
+    if k_alpha is not None:
+        ctrl.k_alpha = k_alpha
     if odo is not None and (commit, keep) != (None, None):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if reach is not None and (commit, keep) == (None, None):

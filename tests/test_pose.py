@@ -387,3 +387,20 @@ def test_every_shipped_pose_regressor_loads_with_the_estimator_it_was_trained_on
         ctrl = make_controller(str(run.relative_to(root)), 128)
         assert Path(ctrl.estimator.run).resolve() == trained_on.resolve()
         assert ctrl.act(obs, {}) in range(NUM_ACTIONS), run.name
+
+
+def test_kalpha_scales_the_bearing_term_of_the_steering_law():
+    """``RUN@kalphaK``: the unicycle law's gain on the regressor's bearing (the regressor shrinks
+    bearings toward 0: ``val_alpha_slope`` 0.68 for ``models/pose-128-ft3-s0``)."""
+    from eval.methods import make_controller
+    from lvs.geometry import HEADING_OFFSETS, nearest_action, unicycle_command
+
+    plain, strong = make_controller("models/pose-128", 128), make_controller("models/pose-128@kalpha2", 128)
+    assert plain.k_alpha == 1.0 and strong.k_alpha == 2.0 and strong.name.endswith("@kalpha2")
+    alpha, psi = math.radians(12), math.radians(5)
+    for ctrl, k in ((plain, 1.0), (strong, 2.0)):
+        turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_alpha=k)[1]
+        assert ctrl.steer(alpha, psi) == nearest_action(turn)
+    assert HEADING_OFFSETS[strong.steer(alpha, psi)] > HEADING_OFFSETS[plain.steer(alpha, psi)]
+    with pytest.raises(UserError, match="@kalpha must be positive"):
+        make_controller("models/pose-128@kalpha0", 128)

@@ -28,7 +28,7 @@ import numpy as np
 
 from lvs.controllers import Explanation
 from lvs.errors import UserError
-from lvs.geometry import HEADING_OFFSETS, K_BETA, MAX_TURN, STEP_FORWARD, nearest_action, polar_errors, unicycle_command, wrap
+from lvs.geometry import HEADING_OFFSETS, K_ALPHA, K_BETA, MAX_TURN, STEP_FORWARD, nearest_action, polar_errors, unicycle_command, wrap
 
 POSE_KIND = "lvs-pose"
 #: the pooled map's side: the regressor reads 32 x 32 cells at every resolution
@@ -261,6 +261,7 @@ class PoseController:
 
             self._forward = compiled(net, torch.zeros(1, INPUTS[self.cfg.inputs], CELLS, CELLS), what="the pose regressor")
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
+        self.k_alpha = K_ALPHA  # RUN@kalphaK: the law's gain on the bearing (the regressor's bearing is shrunk toward 0)
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
         self.last_rho: float | None = None  # and the distance
         self.last_input = None  # and what it was read from
@@ -335,7 +336,7 @@ class PoseController:
 
     def steer(self, alpha: float, psi: float) -> int:
         """The action toward the goal at bearing ``alpha`` and relative heading ``psi``."""
-        turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_beta=self.k_beta,
+        turn = unicycle_command((0.0, 0.0, 0.0), (math.cos(alpha), math.sin(alpha), psi), k_alpha=self.k_alpha, k_beta=self.k_beta,
                                 max_turn=self.max_turn)[1]
         self._values = -np.abs(np.asarray(HEADING_OFFSETS) - turn).astype(np.float32)
         return nearest_action(turn)
