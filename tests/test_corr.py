@@ -101,6 +101,40 @@ def test_mirror_augmentation_keeps_the_labels_consistent(tiny_datasets):
         assert torch.equal(gt[i], ref_gt[i]) or torch.equal(gt[i], mirrored)
 
 
+def test_reverse_maps_invert_the_dataset_maps_and_train_backwards(tiny_datasets, tiny_val, tmp_path):
+    """``--reverse``: each frame's exact goal -> current map, from the dataset's own depth, sends
+    the forward map's targets back where they came from; swapped pairs carry it with the images
+    exchanged; a run logs the val pairs both ways and chooses best/ on their mean."""
+    from train.reverse import load_reverse
+
+    data = TrainData.load(tiny_datasets[0])
+    rev = load_reverse([tiny_datasets[0]])
+    assert rev.shape == data.corr.shape and rev.dtype == np.float16
+    back = []
+    for i in range(len(data)):
+        fwd, r = data.corr[i].astype(np.float32), rev[i].astype(np.float32)
+        v, u = np.nonzero(fwd[..., 2] > 0.5)
+        qu, qv = np.rint(u + fwd[v, u, 0]).astype(int), np.rint(v + fwd[v, u, 1]).astype(int)
+        ok = (qu >= 0) & (qu < 64) & (qv >= 0) & (qv < 64)
+        rr = r[qv[ok], qu[ok]]
+        m = rr[:, 2] > 0.5
+        back.extend(np.hypot(qu[ok][m] + rr[m, 0] - u[ok][m], qv[ok][m] + rr[m, 1] - v[ok][m]))
+    assert len(back) > 1000 and np.median(back) < 1.0  # round trip within a pixel (targets rounded to the pixel)
+    idx = np.arange(6)
+    swap = np.array([True, False] * 3)
+    cur, goal, gt = batch(data, idx, None, "cpu", swap=swap, rev=rev)
+    c0, g0, _ = batch(data, idx, None, "cpu")
+    assert torch.equal(cur[0], g0[0]) and torch.equal(goal[0], c0[0]) and torch.equal(cur[1], c0[1])
+    assert torch.equal(gt[0], torch.from_numpy(rev[0].astype(np.float32)).permute(2, 0, 1))
+    out = tmp_path / "rev"
+    run(CorrTrainConfig(dataset=tiny_datasets[0], out=out, steps=2, batch_size=4, val=tiny_val, eval_every=2, checkpoint_every=2,
+                        val_pairs=8, reverse=0.5))
+    rows = [json.loads(r) for r in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any("val_rev_pooled16_epe_px" in r for r in rows)
+    assert json.loads((out / "best" / "config.json").read_text())["chosen_on"].startswith("mean of val pooled16_epe_px both ways")
+    assert json.loads((out / "config.json").read_text())["identity"]["reverse"] == 0.5
+
+
 def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val):
     cfg = json.loads((corr_run / "config.json").read_text())
     assert cfg["kind"] == "lvs-corr" and cfg["model"]["resolution"] == 64 and cfg["val_split"] == "val"

@@ -67,6 +67,12 @@ class CorrTrainConfig:
     (the states a servo driven by an estimate visits, which the oracle's rollouts never reach)."""
     init: Path | None = None
     """An estimator run whose weights start this one (its model settings are used)."""
+    reverse: float = 0.0
+    """Share of the training pairs read backwards: the goal view as the current one and the frame as
+    the goal, with the exact map of that pair from the dataset's depth (train/reverse.py). The
+    oracle's frames nearly always have the goal ahead, so the maps they teach expand; a servo that
+    has passed its goal sees contracting ones. With --reverse > 0, validation also reads the val
+    pairs backwards and best/ keeps the lowest mean of the two pooled errors."""
 
     def __post_init__(self):
         from lvs.dataset import check_view_goals, dataset_meta
@@ -75,8 +81,8 @@ class CorrTrainConfig:
         self.dataset, self.out = Path(self.dataset), Path(self.out)
         self.val = Path(self.val) if self.val else None
         positive(self, "steps", "batch_size", "val_pairs", "eval_every", "checkpoint_every")
-        if not (self.lr > 0 and self.valid_weight >= 0 and self.match_weight >= 0):
-            raise UserError("need --lr > 0, --valid-weight >= 0 and --match-weight >= 0")
+        if not (self.lr > 0 and self.valid_weight >= 0 and self.match_weight >= 0 and 0 <= self.reverse <= 1):
+            raise UserError("need --lr > 0, --valid-weight >= 0, --match-weight >= 0 and 0 <= --reverse <= 1")
         check_device(self.device)
         meta = dataset_meta(self.dataset)
         res = int(meta["resolution"])
@@ -105,7 +111,7 @@ class CorrTrainConfig:
     def identity(self) -> dict:
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
         d["extra"] = [str(p.resolve()) for p in self.extra]
-        for k in ("extra", "init", "match_weight"):  # runs from before these options keep their identity
+        for k in ("extra", "init", "match_weight", "reverse"):  # runs from before these options keep their identity
             if not d[k]:
                 d.pop(k)
         if not d["model"]["dustbin"]:
@@ -123,15 +129,21 @@ def lr_at(cfg: CorrTrainConfig, step: int) -> float:
 # --------------------------------------------------------------------------- batches
 
 
-def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str, flips: bool = False):
+def batch(data, idx: np.ndarray, rng: np.random.Generator | None, device: str, flips: bool = False,
+          swap: np.ndarray | None = None, rev: np.ndarray | None = None):
     """Current images, goal images (B, 3, R, R) float and GT maps (B, 3, R, R) for frames ``idx``;
-    augmented when ``rng`` is given. ``flips``: also return which pairs were mirrored (bool array)."""
+    augmented when ``rng`` is given. ``flips``: also return which pairs were mirrored (bool array).
+    ``swap`` (bool per pair, with ``rev``, the frames' reverse maps): those pairs read backwards."""
     import torch
 
     flip = np.zeros(len(idx), bool)
-    cur = torch.from_numpy(data.rgb[idx]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
-    goal = torch.from_numpy(data.goal_rgb[data.goal_of[idx]]).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
-    gt = torch.from_numpy(data.corr[idx].astype(np.float32)).permute(0, 3, 1, 2)
+    cur_np, goal_np, gt_np = data.rgb[idx], data.goal_rgb[data.goal_of[idx]], data.corr[idx].astype(np.float32)
+    if swap is not None and swap.any():
+        cur_np, goal_np = np.where(swap[:, None, None, None], goal_np, cur_np), np.where(swap[:, None, None, None], cur_np, goal_np)
+        gt_np = np.where(swap[:, None, None, None], rev[idx].astype(np.float32), gt_np)
+    cur = torch.from_numpy(np.ascontiguousarray(cur_np)).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+    goal = torch.from_numpy(np.ascontiguousarray(goal_np)).permute(0, 3, 1, 2).float().div_(255.0).sub_(0.5)
+    gt = torch.from_numpy(gt_np).permute(0, 3, 1, 2)
     if rng is not None:
         n = len(idx)
         flip = rng.random(n) < 0.5
@@ -197,8 +209,9 @@ def loss_terms(out: dict, gt, valid_weight: float, match_weight: float = 0.0) ->
     return terms
 
 
-def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -> dict:
-    """Quality of the estimator's maps on ``frames`` of ``data`` (eval mode, no grad)."""
+def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32, rev: np.ndarray | None = None) -> dict:
+    """Quality of the estimator's maps on ``frames`` of ``data`` (eval mode, no grad); with ``rev``
+    (the frames' reverse maps), on the same pairs read backwards."""
     import torch
 
     from lvs.corrnet import to_map
@@ -209,8 +222,9 @@ def evaluate(net, data, frames: np.ndarray, device: str, batch_size: int = 32) -
     with torch.no_grad():
         for i in range(0, len(frames), batch_size):
             idx = frames[i : i + batch_size]
-            cur, goal, _ = batch(data, idx, None, device)
-            acc.append(estimate_errors(to_map(net(cur, goal), data.resolution), data.corr[idx].astype(np.float32)))
+            swap = None if rev is None else np.ones(len(idx), bool)
+            cur, goal, gt = batch(data, idx, None, device, swap=swap, rev=rev)
+            acc.append(estimate_errors(to_map(net(cur, goal), data.resolution), gt.permute(0, 2, 3, 1).cpu().numpy()))
     net.train()
     return finish_errors(acc)
 
@@ -250,6 +264,12 @@ def run(cfg: CorrTrainConfig) -> Path:
 
     data = TrainData.load_union([cfg.dataset, *cfg.extra])
     val = TrainData.load(cfg.val) if cfg.val else None
+    rev = vrev = None
+    if cfg.reverse > 0:
+        from train.reverse import load_reverse
+
+        rev = load_reverse([cfg.dataset, *cfg.extra])
+        vrev = load_reverse([cfg.val]) if cfg.val else None
     vframes = None
     if val is not None:
         vframes = np.sort(np.random.default_rng(1234).choice(len(val), size=min(cfg.val_pairs, len(val)), replace=False))
@@ -260,7 +280,8 @@ def run(cfg: CorrTrainConfig) -> Path:
         while step < cfg.steps:
             rng = np.random.default_rng([cfg.seed, step])  # the batch of step s is fixed: resume-exact
             idx = rng.choice(len(data), size=cfg.batch_size, replace=False)
-            cur, goal, gt = batch(data, idx, rng if cfg.augment else None, cfg.device)
+            swap = rng.random(len(idx)) < cfg.reverse if rev is not None else None  # drawn only with --reverse: older runs keep their batches
+            cur, goal, gt = batch(data, idx, rng if cfg.augment else None, cfg.device, swap=swap, rev=rev)
             terms = loss_terms(net(cur, goal), gt, cfg.valid_weight, cfg.match_weight)
             loss = terms["loss"]
             if not math.isfinite(loss.item()):
@@ -280,11 +301,17 @@ def run(cfg: CorrTrainConfig) -> Path:
                 share_cores()  # under lvs reproduce: follow the steps running beside this one
             if vframes is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
                 ev = evaluate(net, val, vframes, cfg.device)
-                log({"step": step, **{f"val_{k}": v for k, v in ev.items() if k != "pairs"}})
+                row = {f"val_{k}": v for k, v in ev.items() if k != "pairs"}
+                score, rule = ev["pooled16_epe_px"], "val pooled16_epe_px"
+                if vrev is not None:  # the same val pairs read backwards; best/ on the mean of both ways
+                    er = evaluate(net, val, vframes, cfg.device, rev=vrev)
+                    row.update({f"val_rev_{k}": v for k, v in er.items() if k != "pairs"})
+                    score, rule = (ev["pooled16_epe_px"] + er["pooled16_epe_px"]) / 2, "mean of val pooled16_epe_px both ways"
+                log({"step": step, **row})
                 bar.set_postfix(val_epe=f"{ev['epe_px']:.2f}", val_pooled=f"{ev['pooled16_epe_px']:.2f}", val_iou=f"{ev['valid_iou']:.2f}")
-                if best is None or ev["pooled16_epe_px"] < best["pooled16_epe_px"]:
-                    best = {"step": step, "pooled16_epe_px": ev["pooled16_epe_px"]}
-                    save_model(net, run_dir / "best", {**full_cfg, "chosen_on": "val pooled16_epe_px", "step": step})
+                if best is None or score < best["pooled16_epe_px"]:
+                    best = {"step": step, "pooled16_epe_px": score}
+                    save_model(net, run_dir / "best", {**full_cfg, "chosen_on": rule, "step": step})
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 checkpoints.save(step, net, opt, {"step": step, "best": best}, full_cfg)
     finally:

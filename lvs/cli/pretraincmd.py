@@ -44,6 +44,7 @@ def pretrain(
     corr_layers: Annotated[int, typer.Option(help="--model corr: " + doc(CM, "layers"))] = CM.layers,
     dustbin: Annotated[bool, typer.Option(help="--model corr: " + doc(CM, "dustbin"))] = CM.dustbin,
     match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
+    reverse: Annotated[float, typer.Option(help="--model corr: " + doc(C, "reverse"))] = C.reverse,
     extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(P, "extra"))] = None,
     init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init") + " --tune-corr: " + doc(J, "init"))] = None,
     tune_corr: Annotated[bool, typer.Option("--tune-corr", help="Train the --init policy and its estimator together, end to end: the oracle's cross-entropy flows through the map into the estimator, beside the estimator's own loss (train/jointtrain.py). Writes a policy run whose corr/ is the tuned estimator.")] = False,
@@ -75,8 +76,8 @@ def pretrain(
                                            ("head-hidden", head_hidden, M.head_hidden), ("head-dropout", head_dropout, M.head_dropout),
                                            ("valid-mask", valid_mask, M.use_valid_mask), ("corr-dim", corr_dim, CM.dim),
                                            ("corr-layers", corr_layers, CM.layers), ("dustbin", dustbin, CM.dustbin),
-                                           ("match-weight", match_weight, C.match_weight), ("corr-lr", corr_lr, J.corr_lr),
-                                           ("corr-weight", corr_weight, J.corr_weight)) if v != d]
+                                           ("match-weight", match_weight, C.match_weight), ("reverse", reverse, C.reverse),
+                                           ("corr-lr", corr_lr, J.corr_lr), ("corr-weight", corr_weight, J.corr_weight)) if v != d]
         if given:
             raise UserError(f"--model pose has its own network and schedule (--pose-width, --lr, --round-lr); drop {', '.join(given)}")
         from train.posetrain import run as run_pose
@@ -124,7 +125,7 @@ def pretrain(
 
         typer.echo(str(run_corr(C(dataset=dataset, out=out or Path("runs/corr"), steps=pick(steps, C.steps), batch_size=pick(batch_size, C.batch_size),
                                   lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=pick(eval_every, C.eval_every),
-                                  checkpoint_every=pick(checkpoint_every, C.checkpoint_every), match_weight=match_weight,
+                                  checkpoint_every=pick(checkpoint_every, C.checkpoint_every), match_weight=match_weight, reverse=reverse,
                                   model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin), extra=list(extra_dataset or []),
                                   init=init))))
         return
