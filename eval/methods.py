@@ -118,6 +118,12 @@ POSE_OPTIONS = ("@kalphaK (the unicycle law's K_alpha, 1 by default), @kbetaK (i
                 "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
 
 
+#: the pose servo's numeric options: what a bad value breaks, and an example
+_POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit0.5"),
+                      "keep": ("@keep's co-visible share must be in (0, 1)", "@keep0.2"),
+                      "reach": ("@reach's distance must be positive", "@reach0.2"), "kalpha": ("@kalpha must be positive", "@kalpha1.5")}
+
+
 def make_pose(method: str, resolution: int):
     """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
@@ -125,8 +131,8 @@ def make_pose(method: str, resolution: int):
 
     path, *opts = method.split("@")
     kw: dict = {}
-    odo = commit = keep = reach = None
-    mirror, k_alpha = False, None
+    odo = None
+    mirror, num = False, {}  # num: @commitR, @keepV, @reachR, @kalphaK
     for o in opts:
         if o == "mirror":
             mirror = True
@@ -136,25 +142,12 @@ def make_pose(method: str, resolution: int):
             if odo <= 0:
                 raise UserError(f"@odo's sigma must be positive in {method!r}")
             continue
-        if (mo := re.fullmatch(r"commit(\d+\.?\d*|\.\d+)", o)) is not None:
-            commit = float(mo.group(1))
-            if commit <= 0:
-                raise UserError(f"@commit's distance must be positive in {method!r}")
-            continue
-        if (mo := re.fullmatch(r"keep(\d+\.?\d*|\.\d+)", o)) is not None:
-            keep = float(mo.group(1))
-            if not 0 < keep < 1:
-                raise UserError(f"@keep's co-visible share must be in (0, 1) in {method!r}, e.g. @keep0.1")
-            continue
-        if (mo := re.fullmatch(r"reach(\d+\.?\d*|\.\d+)", o)) is not None:
-            reach = float(mo.group(1))
-            if reach <= 0:
-                raise UserError(f"@reach's distance must be positive in {method!r}, e.g. @reach0.2")
-            continue
-        if (mo := re.fullmatch(r"kalpha(\d+\.?\d*|\.\d+)", o)) is not None:
-            k_alpha = float(mo.group(1))
-            if k_alpha <= 0:
-                raise UserError(f"@kalpha must be positive in {method!r}, e.g. @kalpha1.5")
+        if (mo := re.fullmatch(r"(commit|keep|reach|kalpha)(\d+\.?\d*|\.\d+)", o)) is not None:
+            name, v = mo.group(1), float(mo.group(2))
+            if not (0 < v < 1 if name == "keep" else v > 0):
+                rule, example = _POSE_NUMBER_RULES[name]
+                raise UserError(f"{rule} in {method!r}, e.g. {example}")
+            num[name] = v
             continue
         m = re.fullmatch(r"(kbeta|turn)(-?\d+\.?\d*|-?\.\d+)", o)
         if m is None:
@@ -168,8 +161,9 @@ def make_pose(method: str, resolution: int):
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
     ctrl.mirror = mirror
-    if k_alpha is not None:
-        ctrl.k_alpha = k_alpha
+    commit, keep, reach = num.get("commit"), num.get("keep"), num.get("reach")
+    if "kalpha" in num:
+        ctrl.k_alpha = num["kalpha"]
     if odo is not None and (commit, keep) != (None, None):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if reach is not None and (commit, keep) == (None, None):
