@@ -68,12 +68,14 @@ def build_reverse_cache(root: Path) -> Path:
     for f in files:
         t = pq.read_table(f, columns=["episode_index", "frame_index", F.DEPTH, F.GOAL_DEPTH, F.STATE, F.GOAL_POSE])
         ep, fr = t["episode_index"].to_numpy(), t["frame_index"].to_numpy()
-        depth, goal_depth = _decode_depth_column(t[F.DEPTH]), _decode_depth_column(t[F.GOAL_DEPTH])
+        depth = _decode_depth_column(t[F.DEPTH])
+        goal_depth = {int(e): _decode_depth_column(t[F.GOAL_DEPTH].slice(int(i), 1))[0]  # constant within an episode: once each
+                      for e, i in zip(*np.unique(ep, return_index=True))}
         state = t[F.STATE].combine_chunks().flatten().to_numpy().reshape(-1, 3)
         goal = t[F.GOAL_POSE].combine_chunks().flatten().to_numpy().reshape(-1, 3)
         for i in range(len(ep)):
             keys.append((int(ep[i]), int(fr[i])))
-            maps.append(correspondence_map(goal_depth[i], goal[i], depth[i], state[i], K).astype(np.float16))
+            maps.append(correspondence_map(goal_depth[int(ep[i])], goal[i], depth[i], state[i], K).astype(np.float16))
             bar.update(1)
     bar.close()
     order = sorted(range(len(keys)), key=lambda i: keys[i])  # (episode, frame), as build_cache sorts
