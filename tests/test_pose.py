@@ -150,7 +150,7 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
                       (("--model", "pose", "--corr", CORR, "--rounds", -1), "--rounds"),
                       (("--model", "pose", "--corr", CORR, "--pose-inputs", "depth"), "--pose-inputs must be one of map, native, rgb"),
                       (("--model", "pose", "--corr", CORR, "--no-augment", "--smooth", 3), "drop --augment, --smooth"),
-                      (("--model", "lvs",), "give --dataset")):
+                      (("--model", "lvs",), "give --dataset"), (("--model", "pose", "--corr", CORR, "--reverse", 0.3), "use it with --model corr")):
         r = cli("pretrain", *args, "--out", tmp_path / "bad")
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not (tmp_path / "bad").exists()

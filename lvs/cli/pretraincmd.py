@@ -64,6 +64,8 @@ def pretrain(
 ) -> None:
     """Train a model supervised on the oracle's actions (cross-entropy): the paper's perception module on the correspondence map (lvs) or a learned baseline on RGB; or, with --model corr, the dense correspondence estimator on the GT maps (RGB pairs in, the map out); or, with --model pose --corr CORR_RUN, a regressor of the goal's pose from the estimator's map, on exact labels and then by DAgger (train/posetrain.py; evaluate it with lvs eval --method RUN); or, with --model clearance, the free distance ahead along each action's heading from the current RGB image, on exact labels at random poses of the train scenes (train/clearance.py; a safety layer for any servo: lvs eval --method METHOD@safe:RUN). Rerun the same command to resume after an interruption."""
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
+    if model != "corr" and reverse != C.reverse:
+        raise UserError(f"--reverse trains the correspondence estimator on pairs read backwards; use it with --model corr, not --model {model}")
     if model == "pose":
         if corr is None:
             raise UserError("--model pose reads a correspondence estimator's maps; give --corr CORR_RUN (an `lvs pretrain --model corr` run)")
@@ -76,8 +78,8 @@ def pretrain(
                                            ("head-hidden", head_hidden, M.head_hidden), ("head-dropout", head_dropout, M.head_dropout),
                                            ("valid-mask", valid_mask, M.use_valid_mask), ("corr-dim", corr_dim, CM.dim),
                                            ("corr-layers", corr_layers, CM.layers), ("dustbin", dustbin, CM.dustbin),
-                                           ("match-weight", match_weight, C.match_weight), ("reverse", reverse, C.reverse),
-                                           ("corr-lr", corr_lr, J.corr_lr), ("corr-weight", corr_weight, J.corr_weight)) if v != d]
+                                           ("match-weight", match_weight, C.match_weight), ("corr-lr", corr_lr, J.corr_lr),
+                                           ("corr-weight", corr_weight, J.corr_weight)) if v != d]
         if given:
             raise UserError(f"--model pose has its own network and schedule (--pose-width, --lr, --round-lr); drop {', '.join(given)}")
         from train.posetrain import run as run_pose
