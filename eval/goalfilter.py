@@ -135,13 +135,21 @@ class GoalMemory:
       succeeding is spent. Where the goal never shows (a co-visible share below ``keep`` all along),
       the robot would otherwise drive to the first reading's placement and circle it until the
       episode times out (16 of the 47 val timeouts of session 37's ensemble). Instead the memory is
-      cleared and the current reading is followed and placed, as the first one is."""
+      cleared and the current reading is followed and placed, as the first one is.
+    - ``search`` (``@searchN``, with ``reach``): before a reached placement is spent, the robot
+      turns at its sharpest for up to ``N`` doubted steps (8 steps of 45 degrees are one full
+      circle), toward the side the reading points to, to look around for the goal; a reading it
+      trusts ends the search. ``@reach`` alone follows the reading at once, and loses episodes the
+      memory-only servo won by circling near the placement (session 39)."""
 
-    def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None, reach: float | None = None):
+    def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None, reach: float | None = None,
+                 search: int | None = None):
         if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)
-                and (reach is None or reach > 0)):
-            raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, k >= 1 and reach > 0; got {commit}, {keep}, {k}, {reach}")
+                and (reach is None or reach > 0) and (search is None or (reach is not None and int(search) == search >= 1))):
+            raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, k >= 1, reach > 0 and an integer search >= 1 "
+                             f"with reach; got {commit}, {keep}, {k}, {reach}, {search}")
         self.commit, self.keep, self.k, self.reach = commit, keep, int(k), reach
+        self.search = None if search is None else int(search)
         self.reset()
 
     def reset(self) -> None:
@@ -149,6 +157,8 @@ class GoalMemory:
         self.points: list[tuple[float, float, float]] = []
         self.reading: tuple[float, float] | None = None
         self.committed = False  # the last update steered by the memory
+        self.turned = 0  # @search: the doubted steps turned so far at the reached placement
+        self.side = 1.0  # and the side turned to
 
     def move(self, forward: float, heading_offset: float) -> None:
         self.pose = move_pose(self.pose, forward, heading_offset)
@@ -158,8 +168,17 @@ class GoalMemory:
         self.reading = (alpha, psi)
         doubt = ((self.commit is not None and rho is not None and rho < self.commit)
                  or (self.keep is not None and valid is not None and valid < self.keep))
-        if doubt and self.points and self.reach is not None and math.dist(self._placed()[:2], (x, y)) < self.reach:
-            self.points.clear()  # the robot is where the memory put the goal, and the goal is not there: spent
+        if not doubt:
+            self.turned = 0
+        elif self.turned or (self.points and self.reach is not None and math.dist(self._placed()[:2], (x, y)) < self.reach):
+            # the robot is where the memory put the goal, and the goal is not there: look around, then spend it
+            if self.search is not None and self.turned < self.search:
+                self.side = self.side if self.turned else (1.0 if alpha >= 0 else -1.0)
+                self.turned += 1
+                self.committed = True
+                return
+            self.points.clear()
+            self.turned = 0
         self.committed = doubt and bool(self.points)
         if not self.committed and rho is not None:
             self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi))
@@ -169,6 +188,8 @@ class GoalMemory:
             return None
         if not self.committed:
             return self.reading
+        if self.turned:
+            return self.side * math.pi / 2, self.side * math.pi / 2  # the sharpest turn toward ``side``
         x, y, th = self.pose
         gx, gy, g_th = self._placed()
         return wrap(math.atan2(gy - y, gx - x) - th), wrap(g_th - th)

@@ -115,24 +115,26 @@ POSE_OPTIONS = ("@kalphaK (the unicycle law's K_alpha, 1 by default), @kbetaK (i
                 "@commitR (below a predicted distance of R m, steer by the odometry toward where the last readings placed the goal), "
                 "@keepV (the same where the map's co-visible share is below V: the goal has left the view), "
                 "@reachR (with @commit / @keep: a placement come within R m of is spent, and the reading is followed again), "
+                "@searchN (with @reach: first turn at the sharpest for up to N steps to look for the goal; 8 are a full circle), "
                 "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
 
 
 #: the pose servo's numeric options: what a bad value breaks, and an example
 _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit0.5"),
                       "keep": ("@keep's co-visible share must be in (0, 1)", "@keep0.2"),
-                      "reach": ("@reach's distance must be positive", "@reach0.2"), "kalpha": ("@kalpha must be positive", "@kalpha1.5")}
+                      "reach": ("@reach's distance must be positive", "@reach0.2"), "kalpha": ("@kalpha must be positive", "@kalpha1.5"),
+                      "search": ("@search's step count must be a positive integer", "@search8")}
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
     from train.pose import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
     odo = None
-    mirror, num = False, {}  # num: @commitR, @keepV, @reachR, @kalphaK
+    mirror, num = False, {}  # num: @commitR, @keepV, @reachR, @kalphaK, @searchN
     for o in opts:
         if o == "mirror":
             mirror = True
@@ -142,9 +144,9 @@ def make_pose(method: str, resolution: int):
             if odo <= 0:
                 raise UserError(f"@odo's sigma must be positive in {method!r}")
             continue
-        if (mo := re.fullmatch(r"(commit|keep|reach|kalpha)(\d+\.?\d*|\.\d+)", o)) is not None:
+        if (mo := re.fullmatch(r"(commit|keep|reach|kalpha|search)(\d+\.?\d*|\.\d+)", o)) is not None:
             name, v = mo.group(1), float(mo.group(2))
-            if not (0 < v < 1 if name == "keep" else v > 0):
+            if not (0 < v < 1 if name == "keep" else v >= 1 and v == int(v) if name == "search" else v > 0):
                 rule, example = _POSE_NUMBER_RULES[name]
                 raise UserError(f"{rule} in {method!r}, e.g. {example}")
             num[name] = v
@@ -168,6 +170,8 @@ def make_pose(method: str, resolution: int):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if reach is not None and (commit, keep) == (None, None):
         raise UserError(f"@reach in {method!r} spends the odometry memory's placements; add @keepV or @commitR")
+    if "search" in num and reach is None:
+        raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
     if odo is not None:
         from eval.goalfilter import GoalFilter
 
@@ -175,7 +179,7 @@ def make_pose(method: str, resolution: int):
     if (commit, keep) != (None, None):
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach)
+        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]))
     return ctrl
 
 

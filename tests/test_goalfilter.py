@@ -160,6 +160,40 @@ def test_memory_spends_a_placement_the_robot_has_reached():
         GoalMemory(keep=0.2, reach=0.0)
 
 
+def test_memory_searches_a_reached_placement_before_spending_it():
+    """``@reachR@searchN``: at a reached placement the robot first turns at its sharpest, toward the
+    side the reading points to, for up to N doubted steps; only then is the placement spent and the
+    reading followed. A trusted reading during the search ends it at once."""
+    from eval.goalfilter import GoalMemory
+    from lvs.geometry import unicycle_command
+
+    def at_placement(search):
+        mem = GoalMemory(keep=0.2, k=3, reach=0.05, search=search)
+        mem.update(0.0, 0.0, 0.2, 0.05)  # placed 0.2 m ahead
+        for _ in range(2):
+            mem.move(0.1, 0.0)
+            mem.update(-1.0, 0.0, 2.0, 0.05)
+        return mem  # the robot stands on the placement; the reading points right
+
+    mem = at_placement(3)
+    assert mem.committed and mem.turned == 1
+    for _ in range(3):
+        a, p = mem.estimate()
+        assert unicycle_command((0.0, 0.0, 0.0), (math.cos(a), math.sin(a), p))[1] == pytest.approx(-math.pi / 4)  # sharpest right
+        mem.move(0.1, -math.pi / 4)
+        mem.update(-1.0, 0.3, 2.0, 0.05)
+    # the third update was the last search step; the fourth spends the placement and follows the reading
+    assert not mem.committed and mem.turned == 0 and mem.estimate() == (-1.0, 0.3) and len(mem.points) == 1
+    mem = at_placement(8)
+    mem.move(0.1, -math.pi / 4)
+    mem.update(0.4, 0.1, 1.5, 0.6)  # the goal shows: followed and placed, the search is over
+    assert not mem.committed and mem.turned == 0 and mem.estimate() == (0.4, 0.1) and len(mem.points) == 2
+    with pytest.raises(ValueError):
+        GoalMemory(keep=0.2, search=8)  # a search needs a reach
+    with pytest.raises(ValueError):
+        GoalMemory(keep=0.2, reach=0.2, search=0)
+
+
 def test_pose_keep_doubts_exactly_the_steps_whose_map_sees_little_of_the_goal():
     """``models/pose-128@keep0.3`` on a real episode (the shipped regressor and estimator, real
     renders): the memory takes over on the steps, after the first, whose estimated map has a

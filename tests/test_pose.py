@@ -156,7 +156,8 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
     assert not (tmp_path / "bad").exists()
     for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45"),
                         (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one"),
-                        (f"{pose_run}@reach0.2", "add @keepV or @commitR"), (f"{pose_run}@keep0.2@reach0", "@reach's distance must be positive")):
+                        (f"{pose_run}@reach0.2", "add @keepV or @commitR"), (f"{pose_run}@keep0.2@reach0", "@reach's distance must be positive"),
+                        (f"{pose_run}@keep0.2@search8", "add @reachR"), (f"{pose_run}@keep0.2@reach0.2@search2.5", "positive integer")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
     with pytest.raises(UserError, match="reads 128x128"):
