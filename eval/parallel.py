@@ -7,6 +7,7 @@ same as the local run's, whatever the chunking or the number of workers."""
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,10 @@ def _chunk_task(dataset: str, data_id: str, method: str, name: str, det: tuple[f
     from lvs.dataset import load_episodes
     from lvs.env import ServoNavEnv
 
+    from lvs.proc import MIRROR_THREAD_ENV
+
     enter_task(token)
+    os.environ[MIRROR_THREAD_ENV] = "0"  # a worker per core: a mirrored estimate's two passes run one after the other
     t0 = time.perf_counter()
     key = (dataset, data_id)  # the dataset's hash: a dataset rewritten at the same path is loaded afresh
     if _CACHE.get("key") != key:  # one env per worker process and dataset, kept for the session's later runs

@@ -316,23 +316,61 @@ class Estimator:
         torch = self._torch
         if flip and (mirror or fb > 0):
             raise ValueError("flip is a plain estimate of the flipped pair: use it without mirror or fb")
-        if flip:
-            rgb = rgb[:, ::-1]
-        with torch.inference_mode():
-            g = self._goal(goal_rgb, mirrored=flip)
-            c = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb))[None].to(self.device)))
-            self.last_output = self._match(c, g)  # the raw forward output (offsets, validity logit, match), for train.pose
-            fwd = to_map(self.last_output, rgb.shape[0], self.threshold)[0]
-            if mirror:
-                cm = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(rgb[:, ::-1]))[None].to(self.device)))
-                mirrored = to_map(self._match(cm, self._goal(goal_rgb, mirrored=True)), rgb.shape[0], self.threshold)[0]
-            if fb > 0:
-                bwd = to_map(self._match(g, c), rgb.shape[0], self.threshold)[0]
         from lvs.correspondence import forward_backward, mirror_average
 
+        if mirror and fb <= 0:
+            (fwd, _), (mirrored, _) = self.estimate_pair(rgb, goal_rgb)
+            return mirror_average(fwd, mirrored)
+        with torch.inference_mode():
+            g = self._goal(goal_rgb, mirrored=flip)
+            if mirror:
+                self._goal(goal_rgb, mirrored=True)
+        fwd, self.last_output, c = self._pass(rgb, flip)  # the raw output (offsets, validity logit, match), for train.pose
+        with torch.inference_mode():
+            if mirror:
+                mirrored = self._pass(rgb, True)[0]
+            if fb > 0:
+                bwd = to_map(self._match(g, c), rgb.shape[0], self.threshold)[0]
         if mirror:
             fwd = mirror_average(fwd, mirrored)
         return forward_backward(fwd, bwd, fb) if fb > 0 else fwd
+
+    def _pass(self, rgb: np.ndarray, flip: bool, threads: int | None = None):
+        """One plain estimate of the current image (flipped left-right with ``flip``) against the
+        cached goal features of the same side: ``(map, raw output, current features)``. Safe to run
+        on two threads at once for the two sides, once both goal features are cached; ``threads``:
+        the torch threads to run it on (the caller's, on the mirror thread: the same sums, so the
+        same bits)."""
+        torch = self._torch
+        if threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        img = rgb[:, ::-1] if flip else rgb
+        with torch.inference_mode():
+            c = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)))
+            out = self._match(c, self._goal_cache[flip])
+            return to_map(out, rgb.shape[0], self.threshold)[0], out, c
+
+    def estimate_pair(self, rgb: np.ndarray, goal_rgb: np.ndarray):
+        """``((map, output), (flipped map, flipped output))``: the plain estimate of the pair and that
+        of the pair flipped left-right (as estimated, not mirrored back), for test-time mirror
+        augmentation. Where this process may use a second core (``lvs.proc.mirror_thread``), the
+        flipped pass runs on a second thread beside the first. Each pass is the same computation on
+        one torch thread either way, so the maps are identical; the step then costs about one pass
+        instead of two (README, Benchmarks)."""
+        from lvs.proc import mirror_thread
+
+        with self._torch.inference_mode():
+            self._goal(goal_rgb)
+            self._goal(goal_rgb, mirrored=True)  # both cached here, before the passes share the cache
+        pool = mirror_thread()
+        if pool is None:
+            plain, flipped = self._pass(rgb, False), self._pass(rgb, True)
+        else:
+            job = pool.submit(self._pass, rgb, True, self._torch.get_num_threads())  # as many torch threads as here
+            plain = self._pass(rgb, False)
+            flipped = job.result()
+        self.last_output = plain[1]
+        return plain[:2], flipped[:2]
 
     def estimate_batch(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) maps of B pairs (no goal caching)."""

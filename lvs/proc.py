@@ -30,6 +30,28 @@ def use_servo_threads() -> int:
     return before
 
 
+MIRROR_THREAD_ENV = "LVS_MIRROR_THREAD"
+"""``0``: run the two passes of a mirrored estimate (``RUN@mirror``) one after the other. By
+default the flipped pass runs on a second thread wherever the process may use two cores."""
+_MIRROR_POOL: list = []
+
+
+def mirror_thread():
+    """The process's one worker thread for the flipped pass of a mirrored estimate
+    (``lvs.corrnet.Estimator.estimate_pair``), or None where there is no second core for it (or
+    ``LVS_MIRROR_THREAD=0``). Each job sets the thread's torch threads to its caller's (one, in a
+    servo loop: ``use_servo_threads``)."""
+    import os
+
+    if os.environ.get(MIRROR_THREAD_ENV, "") == "0" or len(os.sched_getaffinity(0)) < 2:
+        return None
+    if not _MIRROR_POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _MIRROR_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="lvs-mirror"))
+    return _MIRROR_POOL[0]
+
+
 COMPILE_ENV = "LVS_COMPILE"
 """Set to 1 (``lvs eval --compile`` does, for its workers too) and the servo's networks made after
 (the learned estimator, the pose regressor, the clearance check) run through ``torch.compile``."""

@@ -3,6 +3,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -256,6 +257,46 @@ def test_mirror_averages_the_reading_with_that_of_the_flipped_pair():
     assert math.isclose(am2, -am, abs_tol=1e-5) and math.isclose(pm2, -pm, abs_tol=1e-5)
     ctrl.reset(None)
     assert 0 <= ctrl.act(obs, {}) < 7 and ctrl.last_pose == (am, pm)
+
+
+def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeypatch):
+    """The flipped pass of ``@mirror`` runs beside the plain one on a second thread where there is
+    a core for it (``lvs.proc.mirror_thread``): on real renders the maps, the inputs and the
+    actions equal those of the two passes run one after the other, bit for bit."""
+    import torch
+
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+    from lvs.proc import MIRROR_THREAD_ENV, mirror_thread
+    from train.pose import features, features_mirrored
+
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=5)
+        frames = [obs]
+        for a in (3, 5, 1):
+            frames.append(env.step(a)[0])
+    finally:
+        env.close()
+    ctrl = make_controller("models/pose-128@mirror@keep0.2", 128)
+    est, threads = ctrl.estimator, torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        runs = {}
+        for flag in ("0", "1"):
+            monkeypatch.setenv(MIRROR_THREAD_ENV, flag)
+            assert (mirror_thread() is None) == (flag == "0" or len(os.sched_getaffinity(0)) < 2)
+            ctrl.reset(None)
+            runs[flag] = ([ctrl.act(o, {}) for o in frames], ctrl.last_input.clone(), ctrl.last_pose,
+                          est.estimate(frames[-1]["rgb"], frames[-1]["goal_rgb"], mirror=True))
+        assert runs["0"][0] == runs["1"][0] and torch.equal(runs["0"][1], runs["1"][1]) and runs["0"][2] == runs["1"][2]
+        assert np.array_equal(runs["0"][3], runs["1"][3])
+        rgb, goal = frames[1]["rgb"], frames[1]["goal_rgb"]
+        cmap, x, xf = features_mirrored(est, rgb, goal)  # two features() calls, side by side
+        assert np.array_equal(cmap, features(est, rgb, goal)[0]) and torch.equal(x, features(est, rgb, goal)[1])
+        assert torch.equal(xf, features(est, rgb, goal, flip=True)[1])
+    finally:
+        torch.set_num_threads(threads)
 
 
 def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> None:

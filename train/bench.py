@@ -207,7 +207,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time); and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time), the mirrored ones also with the flipped pass after the plain one instead of beside it on a second core (``…_one_core``); and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -217,7 +217,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     import torch
 
     from lvs.corrnet import CorrConfig, Estimator, build
-    from lvs.proc import COMPILE_ENV, use_servo_threads
+    from lvs.proc import COMPILE_ENV, MIRROR_THREAD_ENV, mirror_thread, use_servo_threads
     from lvs.scenes import default_scene_ids
     from train.configs import FinetuneConfig, ModelConfig
     from train.corrtrain import CorrTrainConfig, loss_terms
@@ -306,15 +306,28 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             fpose = PoseController(pose.net, estimator=fast)
             fmirror = PoseController(pose.net, estimator=fast)
             fmirror.mirror = True  # its regressor compiles for the pair of readings at its first step, in median_ms's warm-up
+            fens = PoseController(ens.net, estimator=fast)
+            fens_mirror = PoseController(ens.net, estimator=fast)
+            fens_mirror.mirror = True  # the chosen servo's networks: RUN+RUN+RUN@mirror@safe
             steps = {"pose": fpose, "pose_safe": SafeController(fpose, safe.net, clear=2.0),
-                     "pose_ensemble3_safe": SafeController(PoseController(ens.net, estimator=fast), safe.net, clear=2.0),
-                     "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0)}
+                     "pose_ensemble3_safe": SafeController(fens, safe.net, clear=2.0),
+                     "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0),
+                     "pose_ensemble3_mirror_safe": SafeController(fens_mirror, safe.net, clear=2.0)}
         finally:
             os.environ.pop(COMPILE_ENV) if before is None else os.environ.update({COMPILE_ENV: before})
         out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
         for key, ctrl in steps.items():  # the same steps as above, compiled
             out[f"servo_step_ms_estimator_plus_{key}_compiled"] = round(
                 median_ms(lambda: ctrl.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        out["mirror_thread"] = mirror_thread() is not None  # the flipped pass on a second core (lvs.proc.mirror_thread)
+        before = os.environ.get(MIRROR_THREAD_ENV)
+        os.environ[MIRROR_THREAD_ENV] = "0"  # the mirrored steps again with the two passes one after the other
+        try:
+            for key in ("pose_mirror_safe", "pose_ensemble3_mirror_safe"):
+                out[f"servo_step_ms_estimator_plus_{key}_compiled_one_core"] = round(
+                    median_ms(lambda: steps[key].act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
+        finally:
+            os.environ.pop(MIRROR_THREAD_ENV) if before is None else os.environ.update({MIRROR_THREAD_ENV: before})
         torch.set_num_threads(threads)
         out["infer_ms_per_pair_batch128"] = round(median_ms(lambda: est.estimate_batch(imgs[:128], imgs[1:129]), 2) / 128, 2)
         out[f"train_step_ms_{resolution}"] = round(median_ms(train_step), 1)  # after the inference figures

@@ -119,15 +119,27 @@ def images(rgb: np.ndarray, goal_rgb: np.ndarray):
 def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map", flip: bool = False):
     """The estimator's map of one pair and what the regressor reads of it, ``(C, 32, 32)``; with
     ``flip``, of the pair flipped left-right (``RUN@mirror``)."""
+    cmap = estimator.estimate(rgb, goal_rgb, flip=flip)
+    return cmap, _inputs(cmap, estimator.last_output, rgb, goal_rgb, inputs, flip)
+
+
+def features_mirrored(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
+    """``(map, input, flipped input)``: :func:`features` of the pair and of the pair flipped
+    left-right, from one ``Estimator.estimate_pair`` (the two passes side by side where there is a
+    core for each; the same values as two :func:`features` calls)."""
+    (cmap, out), (fmap, fout) = estimator.estimate_pair(rgb, goal_rgb)
+    return cmap, _inputs(cmap, out, rgb, goal_rgb, inputs, False), _inputs(fmap, fout, rgb, goal_rgb, inputs, True)
+
+
+def _inputs(cmap: np.ndarray, out: dict, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str, flip: bool):
     import torch
 
-    cmap = estimator.estimate(rgb, goal_rgb, flip=flip)
     x = pooled(cmap[None])
     if inputs == "native":
-        x = torch.cat([x, native(estimator.last_output, cmap.shape[0])], 1)
+        x = torch.cat([x, native(out, cmap.shape[0])], 1)
     elif inputs == "rgb":
         x = torch.cat([x, images(rgb[:, ::-1], goal_rgb[:, ::-1]) if flip else images(rgb, goal_rgb)], 1)
-    return cmap, x[0]
+    return x[0]
 
 
 def targets(poses: np.ndarray):
@@ -323,8 +335,10 @@ class PoseController:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
         rgb, goal = observation["rgb"], observation["goal_rgb"]
-        flipped = features(self.estimator, rgb, goal, self.cfg.inputs, flip=True)[1] if self.mirror else None
-        self._cmap, self.last_input = features(self.estimator, rgb, goal, self.cfg.inputs)
+        if self.mirror:
+            self._cmap, self.last_input, flipped = features_mirrored(self.estimator, rgb, goal, self.cfg.inputs)
+        else:
+            (self._cmap, self.last_input), flipped = features(self.estimator, rgb, goal, self.cfg.inputs), None
         alpha, psi = self.last_pose = self.read(self.last_input, flipped)
         if self.filter is not None:
             self.filter.update(alpha, psi, self.last_rho, float(self.last_input[2].mean()))  # GoalFilter or GoalMemory
