@@ -185,7 +185,9 @@ def make_pose(method: str, resolution: int):
 
 def make_pose_ensemble(method: str, resolution: int):
     """``RUN+RUN[+RUN…][@opts]``: pose regressors read as one (their outputs averaged,
-    ``train.pose.ensemble``), on the estimator they share; the options are ``make_pose``'s."""
+    ``train.pose.ensemble``). Members that share an estimator read one estimate; members on
+    different estimators each read their own (``PoseController.from_run``). The options are
+    ``make_pose``'s."""
     from train.pose import is_pose_run
 
     for r in method.split("@")[0].split("+"):

@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -218,10 +219,30 @@ def test_pose_runs_joined_with_plus_read_as_one_averaged_regressor(pose_run, tmp
     cfg = json.loads((c / "config.json").read_text())
     cfg["model"]["corr"] = "models/corr-128-ft2"  # another estimator's maps
     (c / "config.json").write_text(json.dumps(cfg))
-    for method, msg in ((f"{a}+{c}", "must read the same estimator's maps"), (f"{a}+{tmp_path / 'none'}", "does not exist"),
-                        (f"{a}+{CORR}", "is not a pose run")):
+    for method, msg in ((f"{a}+{tmp_path / 'none'}", "does not exist"), (f"{a}+{CORR}", "is not a pose run")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
+    # members on another estimator read its own estimate; every member's output counts equally
+    from lvs.env import ServoNavEnv
+    from train.pose import angles, features
+
+    mix = make_controller(f"{a}+{c}+{b}@mirror", 128)
+    assert [w for *_, w in mix.readers] == pytest.approx([2 / 3, 1 / 3]) and mix.name == "pose-r0+c+b@mirror"
+    assert mix.readers[1][0].run == Path("models/corr-128-ft2") and mix.estimator.run != mix.readers[1][0].run
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=2)
+    finally:
+        env.close()
+    mix.act(obs, {})
+    mirror = torch.tensor([-1.0, 1, -1, 1, 1])
+    with torch.no_grad():
+        out = 0
+        for nets, est, w in (((load_pose(a), net_b), mix.estimator, 2 / 3), ((load_pose(c),), mix.readers[1][0], 1 / 3)):
+            x, xf = features(est, obs["rgb"], obs["goal_rgb"])[1], features(est, obs["rgb"], obs["goal_rgb"], flip=True)[1]
+            out = out + w * sum((n(x[None]) + n(xf[None]) * mirror) / 2 for n in nets) / len(nets)
+    al, ps = angles(out)
+    assert mix.last_pose == pytest.approx((float(al[0]), float(ps[0])), abs=1e-5)
 
 
 def test_mirror_averages_the_reading_with_that_of_the_flipped_pair():

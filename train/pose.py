@@ -158,6 +158,16 @@ def angles(out) -> tuple[np.ndarray, np.ndarray]:
     return torch.atan2(out[:, 0], out[:, 1]).cpu().numpy(), torch.atan2(out[:, 2], out[:, 3]).cpu().numpy()
 
 
+def _output(forward, x, flipped=None):
+    """``forward``'s ``(1, 5)`` output on one input; with ``flipped``, averaged with that of the
+    flipped pair's input, mirrored back (as an ensemble's members are averaged)."""
+    import torch
+
+    with torch.no_grad():
+        out = forward(x[None] if flipped is None else torch.stack([x, flipped]))
+    return out if flipped is None else (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
+
+
 def mirrored(x, y):
     """A left-right mirror of the regressor's inputs and their targets: u flipped, du, alpha and psi negated."""
     x = x.flip(-1).clone()
@@ -261,17 +271,28 @@ class PoseController:
     (PBVS's execution; it never stops: success ends the episode). ``explain()`` gives the actions'
     closeness to that heading change and the estimator's map it read."""
 
-    def __init__(self, net, estimator=None, k_beta: float = K_BETA, max_turn: float = MAX_TURN, name: str = "pose"):
+    def __init__(self, net, estimator=None, k_beta: float = K_BETA, max_turn: float = MAX_TURN, name: str = "pose",
+                 others: tuple = (), weight: float = 1.0):
+        """``others``: ``(net, estimator, weight)`` of more regressors that read other estimators'
+        maps (:meth:`from_run` groups an ensemble's members by estimator); the outputs of all are
+        averaged with the weights (``weight`` is this ``net``'s)."""
         from lvs.corrnet import Estimator
         from lvs.proc import compile_default, compiled
 
         self.net, self.cfg = net, net.cfg
         self.estimator = estimator or Estimator(Path(self.cfg.corr), self.cfg.resolution, what="the pose run's estimator")  # corr as recorded
-        self._forward = net  # through torch.compile under lvs eval --compile (lvs.proc.compiled)
-        if compile_default():
+
+        def forward(n):  # through torch.compile under lvs eval --compile (lvs.proc.compiled)
+            if not compile_default():
+                return n
             import torch
 
-            self._forward = compiled(net, torch.zeros(1, INPUTS[self.cfg.inputs], CELLS, CELLS), what="the pose regressor")
+            return compiled(n, torch.zeros(1, INPUTS[n.cfg.inputs], CELLS, CELLS), what="the pose regressor")
+
+        self._forward = forward(net)
+        total = weight + sum(w for _, _, w in others)
+        self.readers = [(self.estimator, self._forward, net.cfg.inputs, weight / total)] + [
+            (e, forward(n), n.cfg.inputs, w / total) for n, e, w in others]  # (estimator, regressor, inputs, weight)
         self.k_beta, self.max_turn, self.name = k_beta, max_turn, name
         self.k_alpha = K_ALPHA  # RUN@kalphaK: the law's gain on the bearing (the regressor's bearing is shrunk toward 0)
         self.last_pose: tuple[float, float] | None = None  # the last (alpha, psi) read
@@ -286,25 +307,31 @@ class PoseController:
     def from_run(cls, run: Path | list, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
         """The regressor of a run folder with its estimator: ``corr`` as recorded, relative to the
         working directory or else to the run folder (a shipped ``models/`` pair). A list of run
-        folders is an ensemble (:func:`ensemble`); its members must read the same estimator's maps
-        (the same weights) in the same way."""
+        folders is an ensemble (:func:`ensemble`). Members that read the same estimator's maps (the
+        same weights) in the same way are one network on one estimate; members on other estimators
+        (or inputs) form further groups, each on its own estimate, and every member's output counts
+        equally in the mean."""
         from lvs.corrnet import Estimator
         from train.posedata import estimator_key
 
         runs = [Path(r) for r in (run if isinstance(run, (list, tuple)) else [run])]
-        nets, corrs = [], []
+        groups: dict = {}  # (estimator weights, inputs) -> (estimator path, first run, nets), in the order first met
         for r in runs:
-            nets.append(load_pose(r, device))
-            corr = Path(nets[-1].cfg.corr)
-            corrs.append(r / corr if not corr.is_absolute() and not corr.exists() and (r / corr).exists() else corr)
-        for r, n, c in zip(runs[1:], nets[1:], corrs[1:]):
-            if (n.cfg.inputs, n.cfg.resolution) != (nets[0].cfg.inputs, nets[0].cfg.resolution) or estimator_key(c) != estimator_key(corrs[0]):
-                raise UserError(f"the pose ensemble's members must read the same estimator's maps in the same way: {r} reads "
-                                f"{c} ({n.cfg.inputs}, {n.cfg.resolution}px), {runs[0]} reads {corrs[0]} "
-                                f"({nets[0].cfg.inputs}, {nets[0].cfg.resolution}px); join runs trained with the same --corr and --pose-inputs")
-        est = Estimator(corrs[0], nets[0].cfg.resolution, device, what=f"the estimator of pose run {runs[0]}")
+            net = load_pose(r, device)
+            corr = Path(net.cfg.corr)
+            corr = r / corr if not corr.is_absolute() and not corr.exists() and (r / corr).exists() else corr
+            first = next(iter(groups.values()), (None, r, [net]))
+            if net.cfg.resolution != first[2][0].cfg.resolution:
+                raise UserError(f"the pose ensemble's members must read images of one resolution: {r} reads {net.cfg.resolution}px, "
+                                f"{first[1]} {first[2][0].cfg.resolution}px; join runs trained at the same resolution")
+            groups.setdefault((estimator_key(corr), net.cfg.inputs), (corr, r, []))[2].append(net)
+        readers = []
+        for corr, r, nets in groups.values():
+            est = Estimator(corr, nets[0].cfg.resolution, device, what=f"the estimator of pose run {r}")
+            readers.append((nets[0] if len(nets) == 1 else ensemble(nets), est, float(len(nets))))
         names = [r.name if r.parent.name != "rounds" else f"{r.parent.parent.name}-{r.name}" for r in runs]
-        return cls(nets[0] if len(nets) == 1 else ensemble(nets), est, k_beta=k_beta, max_turn=max_turn, name="+".join(names))
+        (net, est, w), others = readers[0], tuple(readers[1:])
+        return cls(net, est, k_beta=k_beta, max_turn=max_turn, name="+".join(names), others=others, weight=w)
 
     @property
     def resolution(self) -> int:
@@ -320,12 +347,11 @@ class PoseController:
         its distance ``rho`` is kept in ``last_rho``. With ``flipped``, the input of the pair flipped
         left-right: its reading, mirrored back (the sines of alpha and psi negated), is averaged
         with the first as an ensemble's members are (:func:`ensemble`)."""
+        return self._reading(_output(self._forward, x, flipped))
+
+    def _reading(self, out) -> tuple[float, float]:
         import torch
 
-        with torch.no_grad():
-            out = self._forward(x[None] if flipped is None else torch.stack([x, flipped]))
-        if flipped is not None:
-            out = (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
         a, p = angles(out)
         self.last_rho = float(torch.exp(out[0, 4]))
         return float(a[0]), float(p[0])
@@ -335,13 +361,19 @@ class PoseController:
             raise UserError(f"the pose run reads {self.resolution}x{self.resolution} images, not {observation['rgb'].shape[0]}; "
                             "evaluate on a dataset of its resolution")
         rgb, goal = observation["rgb"], observation["goal_rgb"]
-        if self.mirror:
-            self._cmap, self.last_input, flipped = features_mirrored(self.estimator, rgb, goal, self.cfg.inputs)
-        else:
-            (self._cmap, self.last_input), flipped = features(self.estimator, rgb, goal, self.cfg.inputs), None
-        alpha, psi = self.last_pose = self.read(self.last_input, flipped)
+        out, share = 0.0, 0.0
+        for i, (est, forward, inputs, w) in enumerate(self.readers):  # one estimate per estimator of the ensemble
+            if self.mirror:
+                cmap, x, flipped = features_mirrored(est, rgb, goal, inputs)
+            else:
+                (cmap, x), flipped = features(est, rgb, goal, inputs), None
+            if i == 0:
+                self._cmap, self.last_input = cmap, x  # the first estimator's, for explain() and the videos
+            o = _output(forward, x, flipped)
+            out, share = (o if len(self.readers) == 1 else out + w * o), share + w * float(x[2].mean())
+        alpha, psi = self.last_pose = self._reading(out)
         if self.filter is not None:
-            self.filter.update(alpha, psi, self.last_rho, float(self.last_input[2].mean()))  # GoalFilter or GoalMemory
+            self.filter.update(alpha, psi, self.last_rho, share)  # GoalFilter or GoalMemory
             alpha, psi = self.filter.estimate()
         action = self.steer(alpha, psi)
         if self.filter is not None:
