@@ -434,7 +434,7 @@ def test_every_shipped_pose_regressor_loads_with_the_estimator_it_was_trained_on
 
     root = Path(__file__).resolve().parents[1]
     runs = sorted((root / "models").glob("pose-128*"))
-    assert {"pose-128", "pose-128-s6", "pose-128-ft3-s0", "pose-128-ft3-s2"} <= {r.name for r in runs}
+    assert {"pose-128", "pose-128-s6", "pose-128-ft3-s0", "pose-128-ft3-s2", "pose-128-ft4-s0", "pose-128-ft4-s2"} <= {r.name for r in runs}
     env = ServoNavEnv(scenes="val", resolution=128)
     try:
         obs, _ = env.reset(seed=5)
