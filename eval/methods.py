@@ -128,8 +128,8 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
 
 def make_pose(method: str, resolution: int):
     """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
-    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.pose``)."""
-    from train.pose import PoseController
+    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.poseservo``)."""
+    from train.poseservo import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}

@@ -298,7 +298,8 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
     # the pose regressor and the clearance check compile under LVS_COMPILE, and act as eager ones do
     from lvs.proc import COMPILE_ENV
     from train.clearance import ClearanceModel, SafeController, build as build_clearance
-    from train.pose import PoseConfig, PoseController, build as build_pose
+    from train.pose import PoseConfig, build as build_pose
+    from train.poseservo import PoseController
 
     torch.manual_seed(0)
     net, guard = build_pose(PoseConfig(resolution=data.resolution)).eval(), build_clearance(ClearanceModel(resolution=data.resolution)).eval()

@@ -269,7 +269,8 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             out["policy_ms_batch1"] = round(median_ms(lambda: policy(x), 50), 2)
         out["servo_step_ms_estimator_plus_policy"] = round(median_ms(servo_step, 50), 2)
         out["servo_hz"] = round(1000.0 / out["servo_step_ms_estimator_plus_policy"], 1)
-        from train.pose import PoseConfig, PoseController, build as build_pose, pooled
+        from train.pose import PoseConfig, build as build_pose, pooled
+        from train.poseservo import PoseController
 
         pose = PoseController(build_pose(PoseConfig(resolution=resolution)).eval(), estimator=est)  # the whole controller step
         with torch.inference_mode():

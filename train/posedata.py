@@ -87,7 +87,7 @@ def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: in
 
 
 def visited_states(controller, split: str, episodes: int, seed: int | list[int], out: Path, desc: str = "dagger") -> dict:
-    """Drive ``controller`` (a ``train.pose.PoseController``) on ``episodes`` fresh episodes of
+    """Drive ``controller`` (a ``train.poseservo.PoseController``) on ``episodes`` fresh episodes of
     ``split``; write every state it acted in, what the regressor read there and the goal's exact pose from there,
     to ``out`` (npz, atomically). Returns the rollouts' success rate and the state count."""
     import torch

@@ -192,7 +192,8 @@ def train_round(cfg: PoseTrainConfig, k: int, net, data: list[Path], val, log, o
 def run(cfg: PoseTrainConfig) -> Path:
     import torch
 
-    from train.pose import PoseController, build, is_pose_run, load_pose, save_pose
+    from train.pose import build, is_pose_run, load_pose, save_pose
+    from train.poseservo import PoseController
     from train.posedata import first_frames, visited_states
     from train.rundir import Checkpoints, MetricsLog, prepare_run_dir, read_metrics, write_json_atomic
 
