@@ -33,7 +33,7 @@ def use_servo_threads() -> int:
 MIRROR_THREAD_ENV = "LVS_MIRROR_THREAD"
 """``0``: run the two passes of a mirrored estimate (``RUN@mirror``) one after the other. By
 default the flipped pass runs on a second thread wherever the process may use two cores."""
-_MIRROR_POOL: list = []
+_MIRROR_POOL: dict = {}  # pid -> the pool: a forked child makes its own (the parent's thread is not in it)
 
 
 def mirror_thread():
@@ -45,11 +45,13 @@ def mirror_thread():
 
     if os.environ.get(MIRROR_THREAD_ENV, "") == "0" or len(os.sched_getaffinity(0)) < 2:
         return None
-    if not _MIRROR_POOL:
+    pid = os.getpid()
+    if pid not in _MIRROR_POOL:
         from concurrent.futures import ThreadPoolExecutor
 
-        _MIRROR_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="lvs-mirror"))
-    return _MIRROR_POOL[0]
+        _MIRROR_POOL.clear()
+        _MIRROR_POOL[pid] = ThreadPoolExecutor(1, thread_name_prefix="lvs-mirror")
+    return _MIRROR_POOL[pid]
 
 
 COMPILE_ENV = "LVS_COMPILE"
