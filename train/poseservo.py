@@ -26,7 +26,6 @@ def _output(forward, x, flipped=None):
     return out if flipped is None else (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
 
 
-
 class PoseController:
     """The regressor's pose -> the unicycle law's heading change -> the nearest of the 7 actions
     (PBVS's execution; it never stops: success ends the episode). ``explain()`` gives the actions'
