@@ -292,7 +292,7 @@ class Estimator:
             blank = torch.zeros(1, 3, self.cfg.resolution, self.cfg.resolution, device=device)
             self._encode = compiled(self.net.encode, blank, what=f"the estimator {self.run}")
             with torch.inference_mode():
-                f = self._encode(blank)
+                f = self._encode(blank.clone())  # features made in inference mode, as in a servo step
             self._match = compiled(self.net.match, f, f, what=f"the estimator {self.run}")
 
     def _goal(self, goal_rgb: np.ndarray, mirrored: bool = False):
@@ -350,27 +350,37 @@ class Estimator:
             out = self._match(c, self._goal_cache[flip])
             return to_map(out, rgb.shape[0], self.threshold)[0], out, c
 
-    def estimate_pair(self, rgb: np.ndarray, goal_rgb: np.ndarray):
+    def estimate_pair(self, rgb: np.ndarray, goal_rgb: np.ndarray, then=None):
         """``((map, output), (flipped map, flipped output))``: the plain estimate of the pair and that
         of the pair flipped left-right (as estimated, not mirrored back), for test-time mirror
         augmentation. Where this process may use a second core (``lvs.proc.mirror_thread``), the
         flipped pass runs on a second thread beside the first. Each pass is the same computation on
         one torch thread either way, so the maps are identical; the step then costs about one pass
-        instead of two (README, Benchmarks)."""
+        instead of two (README, Benchmarks). With ``then``, each side's value is
+        ``then(map, output, flip)`` instead, computed on that side's thread (a pose regressor's
+        reading of it, say, so that it too runs beside the other side's)."""
         from lvs.proc import mirror_thread
 
-        with self._torch.inference_mode():
+        torch = self._torch
+        with torch.inference_mode():
             self._goal(goal_rgb)
             self._goal(goal_rgb, mirrored=True)  # both cached here, before the passes share the cache
+
+        raw: dict = {}
+
+        def side(flip: bool, threads: int | None = None):
+            m, raw[flip], _ = self._pass(rgb, flip, threads)
+            return (m, raw[flip]) if then is None else then(m, raw[flip], flip)
+
         pool = mirror_thread()
         if pool is None:
-            plain, flipped = self._pass(rgb, False), self._pass(rgb, True)
+            plain, flipped = side(False), side(True)
         else:
-            job = pool.submit(self._pass, rgb, True, self._torch.get_num_threads())  # as many torch threads as here
-            plain = self._pass(rgb, False)
+            job = pool.submit(side, True, torch.get_num_threads())  # as many torch threads as here
+            plain = side(False)
             flipped = job.result()
-        self.last_output = plain[1]
-        return plain[:2], flipped[:2]
+        self.last_output = raw[False]
+        return plain, flipped
 
     def estimate_batch(self, rgb: np.ndarray, goal_rgb: np.ndarray) -> np.ndarray:
         """(B, H, W, 3) maps of B pairs (no goal caching)."""

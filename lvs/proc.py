@@ -31,16 +31,19 @@ def use_servo_threads() -> int:
 
 
 MIRROR_THREAD_ENV = "LVS_MIRROR_THREAD"
-"""``0``: run the two passes of a mirrored estimate (``RUN@mirror``) one after the other. By
-default the flipped pass runs on a second thread wherever the process may use two cores."""
+"""``0``: run a servo step's work on one thread: the two passes of a mirrored estimate
+(``RUN@mirror``) and their regressor reads one after the other, and the clearance check
+(``@safe``) after them. By default the flipped side and the check run on a second thread wherever
+the process may use two cores."""
 _MIRROR_POOL: dict = {}  # pid -> the pool: a forked child makes its own (the parent's thread is not in it)
 
 
 def mirror_thread():
-    """The process's one worker thread for the flipped pass of a mirrored estimate
-    (``lvs.corrnet.Estimator.estimate_pair``), or None where there is no second core for it (or
+    """The process's one worker thread for a servo step's second core: the flipped side of a
+    mirrored estimate (``lvs.corrnet.Estimator.estimate_pair``) and the clearance check
+    (``train.clearance.SafeController``), or None where there is no second core for it (or
     ``LVS_MIRROR_THREAD=0``). Each job sets the thread's torch threads to its caller's (one, in a
-    servo loop: ``use_servo_threads``)."""
+    servo loop: ``use_servo_threads``), so its values are those of the same work done in line."""
     import os
 
     if os.environ.get(MIRROR_THREAD_ENV, "") == "0" or len(os.sched_getaffinity(0)) < 2:
@@ -66,19 +69,34 @@ def compile_default() -> bool:
     return os.environ.get(COMPILE_ENV, "") == "1"
 
 
+def _cloned(x):
+    """Copies of the tensors in ``x`` (nested tuples and lists kept), made in the caller's mode."""
+    return type(x)(_cloned(v) for v in x) if isinstance(x, (tuple, list)) else x.clone()
+
+
 def compiled(fn, *example, what: str):
     """``fn`` (a module or a method) through ``torch.compile`` (TorchInductor: its small batch-1 ops
     fused into C++ kernels), compiled now on ``example`` so that the cost (seconds to a minute, less
     once TorchInductor's on-disk cache holds the kernels) is paid here and not in an episode. Its
-    outputs equal eager ones up to float rounding. A UserError if it cannot compile."""
+    outputs equal eager ones up to float rounding. A UserError if it cannot compile. Both ways a
+    servo step calls it are compiled here, so none compiles during a step, where another thread of
+    the step may be running a network (a compile then breaks it).
+
+    The graph's wrapper, which calls the kernels, is C++ too (TorchInductor's ``cpp_wrapper``): the
+    same kernels, so the same values bit for bit, but no Python between them, so two threads of
+    one servo step (``mirror_thread``) do not wait on each other for Python's lock. On this 2-core
+    CPU two estimator passes on two threads took 12.3 and 15.4 ms each with the Python wrapper and
+    11.5 and 11.5 ms with this one (one pass alone: 10.6-11.1 ms)."""
     import torch
 
     from lvs.errors import UserError
 
-    fast = torch.compile(fn, dynamic=False)
-    try:
+    fast = torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
+    try:  # a servo step calls it in one of two ways, each its own compiled graph (TorchDynamo guards on them)
+        with torch.no_grad():
+            fast(*example)  # normal tensors without grad: the pose regressor, the clearance check
         with torch.inference_mode():
-            fast(*example)
+            fast(*_cloned(example))  # tensors made in inference mode: the estimator's
     except Exception as e:  # no C++ compiler, an unsupported platform
         raise UserError(f"torch.compile of {what} failed ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "
                         f"run without --compile (unset {COMPILE_ENV}), or install a C++ compiler for TorchInductor") from None

@@ -284,7 +284,7 @@ def test_the_match_term_trains_the_global_match_and_the_dustbin(tiny_datasets):
 def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_run, tiny_datasets, tmp_path, monkeypatch):
     """torch.compile of the servo's networks (``lvs eval --compile``): the estimator's maps equal eager
     ones up to float rounding (plain, cached-goal and flipped estimates); a guarded pose servo picks
-    the same actions; the eval records the option."""
+    the same actions, mirrored too, and compiles nothing during its steps; the eval records the option."""
     data = TrainData.load(tiny_datasets[0])
     eager, fast = Estimator(corr_run, data.resolution), Estimator(corr_run, data.resolution, compile=True)
     assert fast.compiled and not eager.compiled
@@ -313,6 +313,17 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
         assert acts[0] == acts[1]
         np.testing.assert_allclose(fast_ctrl.last_free, slow_ctrl.last_free, atol=1e-4)
         np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
+    # mirrored, with the flipped side and the check on the second core where there is one: no
+    # network compiles again during a step (compiled() made both graphs a step calls)
+    from torch import _dynamo
+
+    slow_ctrl.inner.mirror = fast_ctrl.inner.mirror = True
+    with _dynamo.config.patch(error_on_recompile=True):
+        for r, g in zip(rgb, goal):
+            acts = [c.act({"rgb": r, "goal_rgb": g}, {}) for c in (slow_ctrl, fast_ctrl)]
+            assert acts[0] == acts[1]
+            np.testing.assert_allclose(fast_ctrl.last_free, slow_ctrl.last_free, atol=1e-4)
+            np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
     _, test = tiny_datasets
     out = tmp_path / "ev"
     r = cli("eval", "--dataset", test, "--out", out, "--episodes", 1, "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth")

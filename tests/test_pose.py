@@ -281,9 +281,10 @@ def test_mirror_averages_the_reading_with_that_of_the_flipped_pair():
 
 
 def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeypatch):
-    """The flipped pass of ``@mirror`` runs beside the plain one on a second thread where there is
-    a core for it (``lvs.proc.mirror_thread``): on real renders the maps, the inputs and the
-    actions equal those of the two passes run one after the other, bit for bit."""
+    """The flipped side of ``@mirror`` (its estimator pass and regressor read) and the clearance
+    check of ``@safe`` run beside the plain side on a second thread where there is a core for it
+    (``lvs.proc.mirror_thread``): on real renders the maps, the inputs, the readings, the free
+    distances and the actions equal those of the same work done in line, bit for bit."""
     import torch
 
     from eval.methods import make_controller
@@ -299,7 +300,7 @@ def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeyp
             frames.append(env.step(a)[0])
     finally:
         env.close()
-    ctrl = make_controller("models/pose-128@mirror@keep0.2", 128)
+    ctrl = make_controller("models/pose-128@mirror@keep0.2@safe:models/clearance-128", 128)
     est, threads = ctrl.estimator, torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -309,9 +310,9 @@ def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeyp
             assert (mirror_thread() is None) == (flag == "0" or len(os.sched_getaffinity(0)) < 2)
             ctrl.reset(None)
             runs[flag] = ([ctrl.act(o, {}) for o in frames], ctrl.last_input.clone(), ctrl.last_pose,
-                          est.estimate(frames[-1]["rgb"], frames[-1]["goal_rgb"], mirror=True))
+                          est.estimate(frames[-1]["rgb"], frames[-1]["goal_rgb"], mirror=True), ctrl.last_free.copy())
         assert runs["0"][0] == runs["1"][0] and torch.equal(runs["0"][1], runs["1"][1]) and runs["0"][2] == runs["1"][2]
-        assert np.array_equal(runs["0"][3], runs["1"][3])
+        assert np.array_equal(runs["0"][3], runs["1"][3]) and np.array_equal(runs["0"][4], runs["1"][4])
         rgb, goal = frames[1]["rgb"], frames[1]["goal_rgb"]
         cmap, x, xf = features_mirrored(est, rgb, goal)  # two features() calls, side by side
         assert np.array_equal(cmap, features(est, rgb, goal)[0]) and torch.equal(x, features(est, rgb, goal)[1])

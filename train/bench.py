@@ -207,7 +207,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time), the mirrored ones also with the flipped pass after the plain one instead of beside it on a second core (``…_one_core``); and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time), the guarded ones also with all of a step's work on one thread (``…_one_core``: the flipped side and the clearance check after the plain side instead of beside it on a second core); and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -306,7 +306,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             out["compile_s"] = round(time.perf_counter() - t0, 1)  # the estimator's
             fpose = PoseController(pose.net, estimator=fast)
             fmirror = PoseController(pose.net, estimator=fast)
-            fmirror.mirror = True  # its regressor compiles for the pair of readings at its first step, in median_ms's warm-up
+            fmirror.mirror = True  # each side read at batch 1, the flipped one on the second core
             fens = PoseController(ens.net, estimator=fast)
             fens_mirror = PoseController(ens.net, estimator=fast)
             fens_mirror.mirror = True  # the chosen servo's networks: RUN+RUN+RUN@mirror@safe
@@ -320,11 +320,11 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
         for key, ctrl in steps.items():  # the same steps as above, compiled
             out[f"servo_step_ms_estimator_plus_{key}_compiled"] = round(
                 median_ms(lambda: ctrl.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
-        out["mirror_thread"] = mirror_thread() is not None  # the flipped pass on a second core (lvs.proc.mirror_thread)
+        out["mirror_thread"] = mirror_thread() is not None  # the flipped side and the check on a second core (lvs.proc.mirror_thread)
         before = os.environ.get(MIRROR_THREAD_ENV)
-        os.environ[MIRROR_THREAD_ENV] = "0"  # the mirrored steps again with the two passes one after the other
+        os.environ[MIRROR_THREAD_ENV] = "0"  # the guarded steps again with all their work on one thread
         try:
-            for key in ("pose_mirror_safe", "pose_ensemble3_mirror_safe"):
+            for key in ("pose_safe", "pose_mirror_safe", "pose_ensemble3_mirror_safe"):
                 out[f"servo_step_ms_estimator_plus_{key}_compiled_one_core"] = round(
                     median_ms(lambda: steps[key].act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
         finally:

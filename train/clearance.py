@@ -305,18 +305,32 @@ class SafeController:
     def reset(self, episode) -> None:
         self.inner.reset(episode)
 
+    def _free(self, rgb: np.ndarray, threads: int | None = None) -> np.ndarray:
+        """The free distance (m) the net reads ahead along each action, on ``threads`` torch threads
+        (the caller's, when run on the second core: the same sums, so the same values)."""
+        import torch
+
+        if threads is not None and torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        with torch.no_grad():
+            return self._forward(self.net.tensor(pool(rgb)[None]))[0].numpy()
+
     def act(self, observation: dict, info: dict):
         import torch
 
         from lvs.controllers import STOP, Motion
 
+        from lvs.proc import mirror_thread
+
         odometry = getattr(self.inner, "filter", None)  # a pose servo's @odo / @commit: it moved by the action it chose
         before = odometry.pose if odometry is not None else None
+        second = mirror_thread()  # the check reads only the current image: on the second core, beside the inner step
+        job = None if second is None else second.submit(self._free, observation["rgb"], torch.get_num_threads())
         action = self.inner.act(observation, info)
+        free = job.result() if job is not None else None
         if isinstance(action, Motion) or int(action) == STOP:
             return action
-        with torch.no_grad():
-            self.last_free = free = self._forward(self.net.tensor(pool(observation["rgb"])[None]))[0].numpy()
+        self.last_free = free = self._free(observation["rgb"]) if free is None else free
         if free[action] >= self.clear:
             return action
         off = np.asarray(HEADING_OFFSETS)

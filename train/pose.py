@@ -130,6 +130,28 @@ def features_mirrored(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: 
     return cmap, _inputs(cmap, out, rgb, goal_rgb, inputs, False), _inputs(fmap, fout, rgb, goal_rgb, inputs, True)
 
 
+def mirror_mean(out, flipped_out):
+    """A ``(1, 5)`` output averaged with that of the pair flipped left-right, mirrored back (the
+    sines of alpha and psi negated), as an ensemble's members are averaged (:func:`ensemble`)."""
+    return (out + flipped_out * out.new_tensor(OUTPUT_MIRROR)) / 2
+
+
+def read_mirrored(estimator, forward, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
+    """``(map, input, output)``: ``forward``'s ``(1, 5)`` output on the pair's input, averaged with
+    that on the pair flipped left-right (:func:`mirror_mean`). Each side's estimate and regressor
+    read run on its own thread where there is a core for each (``Estimator.estimate_pair``); each
+    read is at batch 1, so the values are the same either way."""
+    import torch
+
+    def read(cmap, out, flip):
+        x = _inputs(cmap, out, rgb, goal_rgb, inputs, flip)
+        with torch.no_grad():
+            return cmap, x, forward(x[None])
+
+    (cmap, x, o), (_, _, of) = estimator.estimate_pair(rgb, goal_rgb, then=read)
+    return cmap, x, mirror_mean(o, of)
+
+
 def _inputs(cmap: np.ndarray, out: dict, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str, flip: bool):
     import torch
 

@@ -13,17 +13,18 @@ import numpy as np
 from lvs.controllers import Explanation
 from lvs.errors import UserError
 from lvs.geometry import HEADING_OFFSETS, K_ALPHA, K_BETA, MAX_TURN, STEP_FORWARD, nearest_action, unicycle_command
-from train.pose import CELLS, INPUTS, OUTPUT_MIRROR, angles, ensemble, features, features_mirrored, load_pose
+from train.pose import CELLS, INPUTS, angles, ensemble, features, load_pose, mirror_mean, read_mirrored
 
 
 def _output(forward, x, flipped=None):
     """``forward``'s ``(1, 5)`` output on one input; with ``flipped``, averaged with that of the
-    flipped pair's input, mirrored back (as an ensemble's members are averaged)."""
+    flipped pair's input, mirrored back (:func:`train.pose.mirror_mean`; each read at batch 1, as
+    in a mirrored step)."""
     import torch
 
     with torch.no_grad():
-        out = forward(x[None] if flipped is None else torch.stack([x, flipped]))
-    return out if flipped is None else (out[:1] + out[1:] * out.new_tensor(OUTPUT_MIRROR)) / 2
+        out = forward(x[None])
+        return out if flipped is None else mirror_mean(out, forward(flipped[None]))
 
 
 class PoseController:
@@ -123,13 +124,13 @@ class PoseController:
         rgb, goal = observation["rgb"], observation["goal_rgb"]
         out, share = 0.0, 0.0
         for i, (est, forward, inputs, w) in enumerate(self.readers):  # one estimate per estimator of the ensemble
-            if self.mirror:
-                cmap, x, flipped = features_mirrored(est, rgb, goal, inputs)
+            if self.mirror:  # the flipped side's estimate and read on the second core
+                cmap, x, o = read_mirrored(est, forward, rgb, goal, inputs)
             else:
-                (cmap, x), flipped = features(est, rgb, goal, inputs), None
+                cmap, x = features(est, rgb, goal, inputs)
+                o = _output(forward, x)
             if i == 0:
                 self._cmap, self.last_input = cmap, x  # the first estimator's, for explain() and the videos
-            o = _output(forward, x, flipped)
             out, share = (o if len(self.readers) == 1 else out + w * o), share + w * float(x[2].mean())
         alpha, psi = self.last_pose = self._reading(out)
         if self.filter is not None:
