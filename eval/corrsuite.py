@@ -42,7 +42,7 @@ def check_methods(methods: list[str]) -> list[str]:
 
 
 def _estimators(methods: list[str], resolution: int) -> dict:
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.sources import KeypointMatcher, densify_matches, dis_correspondence
 
     out = {}

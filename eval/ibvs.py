@@ -152,7 +152,7 @@ class IBVS:
             return self._matcher.match(obs["rgb"], obs["goal_rgb"])
         if self.features == "corr":
             if self._estimator is None:
-                from lvs.corrnet import Estimator
+                from lvs.estimator import Estimator
 
                 self._estimator = Estimator(self.corr_run, obs["rgb"].shape[0], what="IBVS features corr:",
                                             threshold=self.corr_threshold)

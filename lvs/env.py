@@ -99,7 +99,7 @@ class ServoNavEnv(gym.Env):
         self.resolution = check_resolution(resolution)
         self._estimator = None
         if correspondence.startswith("learned:") and len(correspondence) > 8:
-            from lvs.corrnet import Estimator
+            from lvs.estimator import Estimator
 
             self._estimator = Estimator(correspondence[8:], self.resolution, what='correspondence="learned:..."')
         elif correspondence != "gt":

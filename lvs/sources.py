@@ -161,7 +161,7 @@ class CorrespondenceSource:
     def load(self, resolution: int) -> None:
         """Load (and check) the learned estimator now, for images of ``resolution``."""
         if self.estimate == "corr" and self._estimator is None:
-            from lvs.corrnet import Estimator
+            from lvs.estimator import Estimator
 
             self._estimator = Estimator(Path(self.corr_run), resolution, what="@corr:", threshold=self.valid)
 

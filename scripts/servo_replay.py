@@ -33,7 +33,7 @@ def depth_ratio(cmap: np.ndarray, cy: float, margin: float = 16.0) -> float | No
 
 def replay(dataset: Path, method: str, episodes: list[int], also: Path | None) -> list[dict]:
     from eval.methods import make_controller
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.dataset import dataset_meta, load_episodes
     from lvs.env import ServoNavEnv
     from lvs.proc import use_servo_threads

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from lvs.corrnet import CorrConfig, Estimator, build
+from lvs.corrnet import CorrConfig, build
+from lvs.estimator import Estimator
 from lvs.correspondence import estimate_errors, finish_errors, pooled
 from train.corrtrain import CorrTrainConfig, batch, loss_terms, run
 from train.data import TrainData

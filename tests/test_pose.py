@@ -338,7 +338,7 @@ def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> 
 def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(tmp_path, monkeypatch):
     import torch
 
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.env import ServoNavEnv
     from train.pose import features, mirrored, native, pooled, targets
 
@@ -364,7 +364,7 @@ def test_native_inputs_read_the_estimators_own_output_and_train_through_dagger(t
 def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path, monkeypatch):
     import torch
 
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.env import ServoNavEnv
     from train.pose import features, mirrored, pooled, recoloured, targets
 

@@ -216,7 +216,8 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
 
     import torch
 
-    from lvs.corrnet import CorrConfig, Estimator, build
+    from lvs.corrnet import CorrConfig, build
+    from lvs.estimator import Estimator
     from lvs.proc import COMPILE_ENV, MIRROR_THREAD_ENV, mirror_thread, use_servo_threads
     from lvs.scenes import default_scene_ids
     from train.configs import FinetuneConfig, ModelConfig

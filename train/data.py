@@ -112,7 +112,7 @@ def build_corr_cache(root: Path, corr_run: Path, batch: int = 64) -> Path:
     import h5py
     from tqdm import tqdm
 
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
 
     base = build_cache(root)
     weights = Path(corr_run) / "model.safetensors"

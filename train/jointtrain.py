@@ -146,7 +146,7 @@ def evaluate(est, policy, data, frames: np.ndarray, device: str, batch: int = 64
 
 
 def _save_corr(est, run_dir: Path, full_cfg: dict, step: int) -> None:
-    """``corr/``: the tuned estimator as a correspondence run (``lvs.corrnet.Estimator`` reads it)."""
+    """``corr/``: the tuned estimator as a correspondence run (``lvs.estimator.Estimator`` reads it)."""
     from lvs.corrnet import CORR_KIND
     from train.rundir import write_json_atomic, write_tensors
 
@@ -162,7 +162,7 @@ def run(cfg: JointConfig) -> Path:
     import torch.nn.functional as Fn
     from tqdm import tqdm
 
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.dataset import dataset_meta
     from train.corrtrain import batch as make_batch, loss_terms
     from train.data import TrainData

@@ -57,7 +57,7 @@ def _build(path: Path, split: str, n: int, seed: int, corr: Path, resolution: in
     import torch
     from tqdm import tqdm
 
-    from lvs.corrnet import Estimator
+    from lvs.estimator import Estimator
     from lvs.env import ServoNavEnv
     from lvs.proc import use_servo_threads
     from train.pose import features, pose_targets

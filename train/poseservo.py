@@ -37,7 +37,7 @@ class PoseController:
         """``others``: ``(net, estimator, weight)`` of more regressors that read other estimators'
         maps (:meth:`from_run` groups an ensemble's members by estimator); the outputs of all are
         averaged with the weights (``weight`` is this ``net``'s)."""
-        from lvs.corrnet import Estimator
+        from lvs.estimator import Estimator
         from lvs.proc import compile_default, compiled
 
         self.net, self.cfg = net, net.cfg
@@ -72,7 +72,7 @@ class PoseController:
         same weights) in the same way are one network on one estimate; members on other estimators
         (or inputs) form further groups, each on its own estimate, and every member's output counts
         equally in the mean."""
-        from lvs.corrnet import Estimator
+        from lvs.estimator import Estimator
         from train.posedata import estimator_key
 
         runs = [Path(r) for r in (run if isinstance(run, (list, tuple)) else [run])]
