@@ -319,7 +319,6 @@ class SafeController:
         import torch
 
         from lvs.controllers import STOP, Motion
-
         from lvs.proc import mirror_thread
 
         odometry = getattr(self.inner, "filter", None)  # a pose servo's @odo / @commit: it moved by the action it chose
