@@ -290,7 +290,7 @@ def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeyp
     from eval.methods import make_controller
     from lvs.env import ServoNavEnv
     from lvs.proc import MIRROR_THREAD_ENV, mirror_thread
-    from train.pose import features, features_mirrored
+    from train.pose import features, mirror_mean, read_mirrored
 
     env = ServoNavEnv(scenes="val", resolution=128)
     try:
@@ -314,9 +314,11 @@ def test_mirror_passes_on_a_second_thread_give_the_same_maps_and_actions(monkeyp
         assert runs["0"][0] == runs["1"][0] and torch.equal(runs["0"][1], runs["1"][1]) and runs["0"][2] == runs["1"][2]
         assert np.array_equal(runs["0"][3], runs["1"][3]) and np.array_equal(runs["0"][4], runs["1"][4])
         rgb, goal = frames[1]["rgb"], frames[1]["goal_rgb"]
-        cmap, x, xf = features_mirrored(est, rgb, goal)  # two features() calls, side by side
+        forward = ctrl.inner._forward
+        cmap, x, o = read_mirrored(est, forward, rgb, goal)  # two features() calls and reads, side by side
         assert np.array_equal(cmap, features(est, rgb, goal)[0]) and torch.equal(x, features(est, rgb, goal)[1])
-        assert torch.equal(xf, features(est, rgb, goal, flip=True)[1])
+        with torch.no_grad():
+            assert torch.equal(o, mirror_mean(forward(x[None]), forward(features(est, rgb, goal, flip=True)[1][None])))
     finally:
         torch.set_num_threads(threads)
 

@@ -122,14 +122,6 @@ def features(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "ma
     return cmap, _inputs(cmap, estimator.last_output, rgb, goal_rgb, inputs, flip)
 
 
-def features_mirrored(estimator, rgb: np.ndarray, goal_rgb: np.ndarray, inputs: str = "map"):
-    """``(map, input, flipped input)``: :func:`features` of the pair and of the pair flipped
-    left-right, from one ``Estimator.estimate_pair`` (the two passes side by side where there is a
-    core for each; the same values as two :func:`features` calls)."""
-    (cmap, out), (fmap, fout) = estimator.estimate_pair(rgb, goal_rgb)
-    return cmap, _inputs(cmap, out, rgb, goal_rgb, inputs, False), _inputs(fmap, fout, rgb, goal_rgb, inputs, True)
-
-
 def mirror_mean(out, flipped_out):
     """A ``(1, 5)`` output averaged with that of the pair flipped left-right, mirrored back (the
     sines of alpha and psi negated), as an ensemble's members are averaged (:func:`ensemble`)."""
