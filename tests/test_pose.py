@@ -123,6 +123,32 @@ def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
     assert steps == [6, 10]  # each step logged once
 
 
+def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_run, tmp_path):
+    """--init makes round 0 the given regressor; --dagger-servo drives each DAgger round with the options
+    (here the odometry memory and the clearance check), and its states are what round 1 learns from."""
+    from safetensors.numpy import load_file
+
+    small = list(SMALL[:-2])  # the network comes from --init
+    assert SMALL[-2] == "--pose-width" and small[2:4] == ["--corr", CORR]
+    out = tmp_path / "ds"
+    servo = "@keep0.2@reach0.2@search8@safe:models/clearance-128@clear0.4"
+    r = cli("pretrain", "--out", out, "--rounds", 1, "--init", pose_run, "--dagger-servo", servo, "--seed", 3, *small)
+    assert r.returncode == 0, r.stderr
+    w0, init = load_file(str(out / "rounds" / "r0" / "model.safetensors")), load_file(str(pose_run / "model.safetensors"))
+    assert w0.keys() == init.keys() and all(np.array_equal(w0[k], init[k]) for k in w0)
+    assert any(not np.array_equal(w0[k], v) for k, v in load_file(str(out / "model.safetensors")).items())
+    ident = json.loads((out / "config.json").read_text())["identity"]
+    assert ident["servo"] == servo and ident["init"] == str(pose_run.resolve()) and ident["model"]["width"] == 8
+    d1 = np.load(out / "dagger" / "d1.npz")
+    assert len(d1["x"]) == len(d1["pose"]) >= 1
+    for args, msg in ((("--dagger-servo", "mirror"), "starting with @"), (("--dagger-servo", "@bogus"), "unknown pose-regressor option"),
+                      (("--corr", "models/corr-128-ft4"), "reads the maps of"), (("--pose-width", 16), "drop --pose-width")):
+        rest = small[:2] + small[4:] if args[0] == "--corr" else small
+        r = cli("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+    assert not (tmp_path / "bad").exists()
+
+
 def test_the_regressor_servos_in_lvs_eval(pose_run, tmp_path):
     from datagen.generate import DatagenConfig, run
 

@@ -72,6 +72,10 @@ class PoseTrainConfig:
     """Steps between monitor passes on the val pairs."""
     checkpoint_every: int = 250
     """Steps between checkpoints."""
+    init: Path | None = None
+    """A pose run (on the same estimator) whose weights are round 0 instead of training it; the DAgger rounds follow from them."""
+    servo: str = ""
+    """The options each DAgger round drives the last round's regressor with, as an `lvs eval --method RUN@...` suffix (e.g. @mirror@keep0.2@safe:models/clearance-128@clear0.4), so that it learns the states of the servo it will be deployed in. Empty: the bare regressor."""
 
     def __post_init__(self):
         from train.checks import check_device, positive
@@ -86,6 +90,11 @@ class PoseTrainConfig:
 
         res = int(read_config(self.corr, "--corr")["model"]["resolution"])
         self.model = PoseConfig.from_dict({**asdict(self.model), "resolution": res, "corr": str(self.corr)})
+        if self.servo and not self.servo.startswith("@"):
+            raise UserError(f"--dagger-servo is a method's options, starting with @ (e.g. @mirror@keep0.2), not {self.servo!r}")
+        if self.init is not None:
+            self.init = Path(self.init)
+            self.model = PoseConfig.from_dict({**init_model(self.init, self.corr), "resolution": res, "corr": str(self.corr)})
 
     def identity(self) -> dict:
         from train.posedata import estimator_key
@@ -97,7 +106,27 @@ class PoseTrainConfig:
         d["estimator"] = estimator_key(self.corr)  # the estimator's weights: retrained in place, it is another run
         for k in ("out", "rounds", "device", "eval_every", "checkpoint_every"):
             d.pop(k)
+        for k in ("init", "servo"):  # the defaults: a run made before the options existed is the same run
+            if not d[k]:
+                d.pop(k)
+        if self.init is not None:
+            import hashlib
+
+            d["init_weights"] = hashlib.sha1((self.init / "model.safetensors").read_bytes()).hexdigest()[:16]
         return d
+
+
+def init_model(init: Path, corr: Path) -> dict:
+    """The model config of ``--init``'s regressor, which must read ``corr``'s maps (the same weights)."""
+    from train.pose import load_pose
+    from train.posedata import estimator_key
+
+    net = load_pose(init)
+    own = Path(net.cfg.corr)
+    own = init / own if not own.is_absolute() and not own.exists() and (init / own).exists() else own  # a shipped models/ pair
+    if not own.exists() or estimator_key(own) != estimator_key(corr):
+        raise UserError(f"--init {init} reads the maps of {net.cfg.corr}, not of --corr {corr}; give the estimator it was trained on")
+    return asdict(net.cfg)
 
 
 def one_cycle(step: int, total: int, peak: float) -> float:
@@ -189,7 +218,10 @@ def train_round(cfg: PoseTrainConfig, k: int, net, data: list[Path], val, log, o
         bar.close()
 
 
-def run(cfg: PoseTrainConfig) -> Path:
+def run(cfg: PoseTrainConfig, rollout=None) -> Path:
+    """Train (or resume) the run of ``cfg``. ``rollout(regressor_run) -> controller`` is what each
+    DAgger round drives (the CLI builds ``cfg.servo``'s with ``eval.methods``); by default the bare
+    regressor."""
     import torch
 
     from train.pose import build, is_pose_run, load_pose, save_pose
@@ -228,11 +260,16 @@ def run(cfg: PoseTrainConfig) -> Path:
                 dk = run_dir / "dagger" / f"d{k}.npz"
                 if not dk.exists():
                     dk.parent.mkdir(exist_ok=True)
-                    ctrl = PoseController(load_pose(run_dir / "rounds" / f"r{k - 1}"))
+                    last = run_dir / "rounds" / f"r{k - 1}"
+                    ctrl = rollout(last) if rollout is not None else PoseController(load_pose(last))
                     stats = visited_states(ctrl, "train", cfg.dagger_episodes, [cfg.seed, k], dk, desc=f"dagger round {k}")
                     log({"step": offset(k), "round": k, **{f"dagger_{n}": v for n, v in stats.items()}})
                 data.append(dk)
             if k in done:
+                continue
+            if k == 0 and cfg.init is not None:  # round 0 is --init's regressor
+                net.load_state_dict(load_pose(cfg.init, cfg.device).state_dict())
+                save_pose(net, run_dir / "rounds" / "r0", {**full_cfg, "round": 0})
                 continue
             if k > 0:
                 net.load_state_dict(load_pose(run_dir / "rounds" / f"r{k - 1}", cfg.device).state_dict())

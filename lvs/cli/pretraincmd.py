@@ -46,7 +46,7 @@ def pretrain(
     match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
     reverse: Annotated[float, typer.Option(help="--model corr: " + doc(C, "reverse"))] = C.reverse,
     extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(P, "extra"))] = None,
-    init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init") + " --tune-corr: " + doc(J, "init"))] = None,
+    init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init") + " --tune-corr: " + doc(J, "init") + " --model pose: " + doc(PT, "init"))] = None,
     tune_corr: Annotated[bool, typer.Option("--tune-corr", help="Train the --init policy and its estimator together, end to end: the oracle's cross-entropy flows through the map into the estimator, beside the estimator's own loss (train/jointtrain.py). Writes a policy run whose corr/ is the tuned estimator.")] = False,
     corr_lr: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_lr"))] = J.corr_lr,
     corr_weight: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_weight"))] = J.corr_weight,
@@ -57,6 +57,7 @@ def pretrain(
     round_steps: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "round_steps"))] = PT.round_steps,
     round_lr: Annotated[float, typer.Option(help="--model pose: " + doc(PT, "round_lr"))] = PT.round_lr,
     dagger_episodes: Annotated[int, typer.Option(help="--model pose: " + doc(PT, "dagger_episodes"))] = PT.dagger_episodes,
+    dagger_servo: Annotated[str, typer.Option(help="--model pose: " + doc(PT, "servo"))] = PT.servo,
     pose_width: Annotated[int, typer.Option(help="--model pose: " + doc(PM, "width"))] = PM.width,
     pose_inputs: Annotated[str, typer.Option(help="--model pose: " + doc(PM, "inputs"))] = PM.inputs,
     clear_frames: Annotated[int, typer.Option(help="--model clearance: " + doc(CL, "frames"))] = CL.frames,
@@ -72,7 +73,7 @@ def pretrain(
         if dataset is not None or val is not None:
             raise UserError("--model pose samples fresh train-split pairs and monitors on val-split pairs; drop --dataset and --val "
                             "(choose its rounds with `lvs eval --method RUN/rounds/rK` on a val dataset)")
-        given = [f"--{n}" for n, v, d in (("init", init, None), ("tune-corr", tune_corr, False), ("lr-schedule", lr_schedule, P.lr_schedule),
+        given = [f"--{n}" for n, v, d in (("tune-corr", tune_corr, False), ("lr-schedule", lr_schedule, P.lr_schedule),
                                            ("augment", augment, P.augment), ("extra-dataset", extra_dataset or None, None),
                                            ("smooth", smooth, M.smooth), ("coords", coords, M.coords), ("memory", memory, M.memory),
                                            ("head-hidden", head_hidden, M.head_hidden), ("head-dropout", head_dropout, M.head_dropout),
@@ -84,11 +85,22 @@ def pretrain(
             raise UserError(f"--model pose has its own network and schedule (--pose-width, --lr, --round-lr); drop {', '.join(given)}")
         from train.posetrain import run as run_pose
 
-        typer.echo(str(run_pose(PT(corr=corr, out=out or PT.out, model=PM(width=pose_width, inputs=pose_inputs), pairs=pairs, pairs_seed=pairs_seed,
-                                   val_pairs=val_pairs, steps=pick(steps, PT.steps), rounds=rounds, round_steps=round_steps,
-                                   dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
-                                   round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
-                                   checkpoint_every=pick(checkpoint_every, PT.checkpoint_every)))))
+        if init is not None and (pose_width, pose_inputs) != (PM.width, PM.inputs):
+            raise UserError("--init gives the pose regressor its network; drop --pose-width and --pose-inputs")
+        rollout = None
+        if dagger_servo:
+            from eval.methods import make_controller
+
+            rollout = lambda r: make_controller(f"{r}{dagger_servo}", res)  # noqa: E731
+        cfg = PT(corr=corr, out=out or PT.out, model=PM(width=pose_width, inputs=pose_inputs), pairs=pairs, pairs_seed=pairs_seed,
+                 val_pairs=val_pairs, steps=pick(steps, PT.steps), rounds=rounds, round_steps=round_steps,
+                 dagger_episodes=dagger_episodes, batch_size=pick(batch_size, PT.batch_size), lr=pick(lr, PT.lr),
+                 round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
+                 checkpoint_every=pick(checkpoint_every, PT.checkpoint_every), init=init, servo=dagger_servo)
+        res = cfg.model.resolution
+        if rollout is not None and init is not None:
+            rollout(init)  # a bad --dagger-servo stops here, not after round 0
+        typer.echo(str(run_pose(cfg, rollout)))
         return
     if model == "clearance":
         given = [f"--{n}" for n, v, d in (("dataset", dataset, None), ("val", val, None), ("corr", corr, None), ("init", init, None),
