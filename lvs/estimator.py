@@ -57,15 +57,18 @@ class Estimator:
                 f = self._encode(blank.clone())  # features made in inference mode, as in a servo step
             self._match = compiled(self.net.match, f, f, what=f"the estimator {self.run}")
 
-    def _goal(self, goal_rgb: np.ndarray, mirrored: bool = False):
+    def _goal(self, goal_rgb: np.ndarray, *sides: bool):
+        """The goal image's features for each side (``True``: flipped left-right; by default the
+        plain side only), encoded once per goal image: the image is hashed once per call."""
         key = (goal_rgb.shape, hash(goal_rgb.tobytes()))
         if self._goal_cache.get("key") != key:
             self._goal_cache = {"key": key}
-        if mirrored not in self._goal_cache:
-            img = goal_rgb[:, ::-1] if mirrored else goal_rgb
-            g = self._torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
-            self._goal_cache[mirrored] = self._encode(self.net.normalise(g))
-        return self._goal_cache[mirrored]
+        for mirrored in sides or (False,):
+            if mirrored not in self._goal_cache:
+                img = goal_rgb[:, ::-1] if mirrored else goal_rgb
+                g = self._torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
+                self._goal_cache[mirrored] = self._encode(self.net.normalise(g))
+        return self._goal_cache[sides[0] if sides else False]
 
     def estimate(self, rgb: np.ndarray, goal_rgb: np.ndarray, fb: float = 0.0, mirror: bool = False, flip: bool = False) -> np.ndarray:
         """The (H, W, 3) float32 map current -> goal of one pair of uint8 RGB images; with ``fb`` > 0
@@ -84,9 +87,7 @@ class Estimator:
             (fwd, _), (mirrored, _) = self.estimate_pair(rgb, goal_rgb)
             return mirror_average(fwd, mirrored)
         with torch.inference_mode():
-            g = self._goal(goal_rgb, mirrored=flip)
-            if mirror:
-                self._goal(goal_rgb, mirrored=True)
+            g = self._goal(goal_rgb, flip, *((True,) if mirror else ()))
         fwd, self.last_output, c = self._pass(rgb, flip)  # the raw output (offsets, validity logit, match), for train.pose
         with torch.inference_mode():
             if mirror:
@@ -103,9 +104,10 @@ class Estimator:
         on two threads at once for the two sides, once both goal features are cached; ``threads``:
         the torch threads to run it on (the caller's, on the mirror thread: the same sums, so the
         same bits)."""
+        from lvs.proc import on_threads
+
         torch = self._torch
-        if threads is not None and torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
+        on_threads(threads)
         img = rgb[:, ::-1] if flip else rgb
         with torch.inference_mode():
             c = self._encode(self.net.normalise(torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)))
@@ -125,8 +127,7 @@ class Estimator:
 
         torch = self._torch
         with torch.inference_mode():
-            self._goal(goal_rgb)
-            self._goal(goal_rgb, mirrored=True)  # both cached here, before the passes share the cache
+            self._goal(goal_rgb, False, True)  # both cached here, before the passes share the cache
 
         raw: dict = {}
 

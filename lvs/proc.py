@@ -30,6 +30,17 @@ def use_servo_threads() -> int:
     return before
 
 
+def on_threads(threads: int | None) -> None:
+    """Run this thread's torch ops on ``threads`` threads (None: leave them): a job on the second
+    core's thread (:func:`mirror_thread`) takes its caller's count, so that its sums, and so its
+    values, are those of the same work done in line."""
+    if threads is not None:
+        import torch
+
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
 MIRROR_THREAD_ENV = "LVS_MIRROR_THREAD"
 """``0``: run a servo step's work on one thread: the two passes of a mirrored estimate
 (``RUN@mirror``) and their regressor reads one after the other, and the clearance check

@@ -310,8 +310,9 @@ class SafeController:
         (the caller's, when run on the second core: the same sums, so the same values)."""
         import torch
 
-        if threads is not None and torch.get_num_threads() != threads:
-            torch.set_num_threads(threads)
+        from lvs.proc import on_threads
+
+        on_threads(threads)
         with torch.no_grad():
             return self._forward(self.net.tensor(pool(rgb)[None]))[0].numpy()
 
