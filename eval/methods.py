@@ -10,6 +10,7 @@ from pathlib import Path
 from eval.ibvs import DEPTHS, FEATURES, IBVS
 from lvs.controllers import Oracle
 from lvs.errors import UserError
+from lvs.geometry import NUM_ACTIONS
 
 IBVS_VARIANTS = ["ibvs"] + [f"ibvs-{f}-{d}" for f in FEATURES for d in DEPTHS]
 
@@ -218,26 +219,32 @@ def detector_suffix(det: tuple[float, float]) -> str:
     return (f"@box{det[0]:g}" if det[0] else "") + (f"@part{det[1]:g}" if det[1] else "")
 
 
-def safety_of(method: str) -> tuple[str, str | None, float]:
-    """``METHOD@safe:RUN[@clearD]`` -> (METHOD, RUN, D): the clearance run that guards the servo
-    (``train.clearance.SafeController``) and the free distance it keeps, 0.2 m by default."""
-    keep, run, clear = [], None, None
+def safety_of(method: str) -> tuple[str, str | None, float, int]:
+    """``METHOD@safe:RUN[@clearD][@widenK]`` -> (METHOD, RUN, D, K): the clearance run that guards the
+    servo (``train.clearance.SafeController``), the free distance it keeps (0.2 m by default) and
+    how many neighbouring headings on each side an action's free distance is the least over (0)."""
+    keep, run, clear, widen = [], None, None, None
     for i, part in enumerate(method.split("@")):
         if i and part.startswith("safe:"):
             run = part[5:]
         elif i and (m := re.fullmatch(r"clear(\d+\.?\d*|\.\d+)", part)):
             clear = float(m.group(1))
+        elif i and (m := re.fullmatch(r"widen(\d+)", part)):
+            widen = int(m.group(1))
+            if not 1 <= widen < NUM_ACTIONS:
+                raise UserError(f"@widen in {method!r} counts neighbouring headings; give 1 to {NUM_ACTIONS - 1}, e.g. @widen2")
         else:
             keep.append(part)
-    if clear is not None and run is None:
-        raise UserError(f"@clear in {method!r} sets the free distance @safe:RUN keeps; add @safe:RUN (an `lvs pretrain --model clearance` run)")
+    for opt, val in (("@clear", clear), ("@widen", widen)):
+        if val is not None and run is None:
+            raise UserError(f"{opt} in {method!r} sets how @safe:RUN checks the actions; add @safe:RUN (an `lvs pretrain --model clearance` run)")
     if run is not None and not run:
         raise UserError(f"@safe: in {method!r} needs a clearance run folder, e.g. @safe:models/clearance-128")
-    return "@".join(keep), run, 0.2 if clear is None else clear
+    return "@".join(keep), run, 0.2 if clear is None else clear, widen or 0
 
 
 def make_controller(method: str, resolution: int, seed: int = 0):
-    base, safe, clear = safety_of(method)
+    base, safe, clear, widen = safety_of(method)
     if safe is None:
         return _make_controller(method, resolution, seed)
     from train.clearance import SafeController, load
@@ -247,7 +254,8 @@ def make_controller(method: str, resolution: int, seed: int = 0):
         raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; train a clearance run at that resolution")
     inner = _make_controller(base, resolution, seed)
-    return SafeController(inner, net, clear, name=f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else ""))
+    name = f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else "") + (f"@widen{widen}" if widen else "")
+    return SafeController(inner, net, clear, name=name, widen=widen)
 
 
 def _make_controller(method: str, resolution: int, seed: int = 0):

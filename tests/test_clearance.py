@@ -132,6 +132,22 @@ def test_the_safety_layer_keeps_clear_actions_and_replaces_blocked_ones(clearanc
     assert SafeController(Fixed(3), net).act(obs, {}) == 1  # straight ahead blocked: the nearer of the two (the right on a tie)
     assert SafeController(Fixed(3), net, clear=0.95).act(obs, {}) == 0  # nothing has 0.95 m: the roomiest
     assert SafeController(Fixed(3), net).resolution == 128
+    # @widen1: a heading is as free as the least of it and its neighbours: 1 and 5 now border the blocked 2..4
+    assert SafeController(Fixed(6), net, widen=1).act(obs, {}) == 6
+    assert SafeController(Fixed(5), net, widen=1).act(obs, {}) == 6 and SafeController(Fixed(1), net, widen=1).act(obs, {}) == 0
+    assert SafeController(Fixed(3), net, widen=2).act(obs, {}) == 0  # nothing has 0.2 m once widened by 2: the roomiest
+    guard = SafeController(Fixed(5), net, widen=1)
+    guard.act(obs, {})
+    assert np.allclose(guard.last_free, [0.9, 0.9, 0.05, 0.05, 0.05, 0.9, 0.9], atol=1e-5)  # the net's own reading is kept
+
+
+def test_widened_is_the_least_over_the_neighbouring_headings():
+    from train.clearance import widened
+
+    free = np.array([1.0, 0.8, 0.1, 0.9, 0.95, 0.7, 0.3], np.float32)
+    assert widened(free, 0) is free
+    assert np.allclose(widened(free, 1), [0.8, 0.1, 0.1, 0.1, 0.7, 0.3, 0.3])
+    assert np.allclose(widened(free, 6), [0.1] * 7)
 
 
 def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_path):
@@ -148,10 +164,12 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
     assert list(res["methods"]) == [f"oracle@safe:{clr}@clear0.1", f"models/pose-128@safe:{clr}"]
     assert all(m["episodes"] == 2 for m in res["methods"].values())
     for method, msg in ((f"oracle@safe:{tmp_path / 'none'}", "does not exist"), ("oracle@safe:models/pose-128", "not a trained clearance run"),
-                        ("oracle@clear0.2", "add @safe:RUN"),
+                        ("oracle@clear0.2", "add @safe:RUN"), ("oracle@widen2", "add @safe:RUN"),
+                        (f"oracle@safe:{clr}@widen0", "give 1 to 6"), (f"oracle@safe:{clr}@widen7", "give 1 to 6"),
                         (f"oracle@safe:{clr}", None)):
         if msg is None:
             assert make_controller(method, 128).name == f"oracle@safe:{clr.name}"
+            assert make_controller(method + "@widen2", 128).widen == 2
             continue
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)

@@ -280,14 +280,23 @@ def load(run: Path, device: str = "cpu"):
     return net.to(device).eval()
 
 
+def widened(free: np.ndarray, k: int) -> np.ndarray:
+    """Each heading's free distance as the least over it and its ``k`` neighbours on each side: the
+    disc is 0.36 m wide, and an obstacle close beside it is mostly outside the image (@widenK)."""
+    if k <= 0:
+        return free
+    return np.array([free[max(0, a - k) : a + k + 1].min() for a in range(len(free))], dtype=free.dtype)
+
+
 class SafeController:
     """``inner``'s action, unless the clearance net reads less than ``clear`` m free along it: then
-    the action nearest in heading with that much room, or the roomiest if none has."""
+    the action nearest in heading with that much room, or the roomiest if none has. With ``widen``
+    K, an action's free distance is the least the net reads over it and K headings on each side."""
 
-    def __init__(self, inner, net, clear: float = 0.2, name: str | None = None):
+    def __init__(self, inner, net, clear: float = 0.2, name: str | None = None, widen: int = 0):
         from lvs.proc import compile_default, compiled
 
-        self.inner, self.net, self.clear = inner, net, float(clear)
+        self.inner, self.net, self.clear, self.widen = inner, net, float(clear), int(widen)
         self._forward = net  # through torch.compile under lvs eval --compile
         if compile_default():
             import torch
@@ -331,6 +340,7 @@ class SafeController:
         if isinstance(action, Motion) or int(action) == STOP:
             return action
         self.last_free = free = self._free(observation["rgb"]) if free is None else free
+        free = widened(free, self.widen)
         if free[action] >= self.clear:
             return action
         off = np.asarray(HEADING_OFFSETS)
