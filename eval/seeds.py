@@ -54,6 +54,7 @@ def _seedless(run: Path):
     ident.pop("seed", None)
     if ident.get("init"):
         ident["init"] = _seedless(Path(ident["init"]))
+        ident.pop("init_weights", None)  # each seed's own init's weights (a pose run's --init): its identity stands for them
     return ident
 
 

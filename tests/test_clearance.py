@@ -139,6 +139,9 @@ def test_the_safety_layer_keeps_clear_actions_and_replaces_blocked_ones(clearanc
     guard = SafeController(Fixed(5), net, widen=1)
     guard.act(obs, {})
     assert np.allclose(guard.last_free, [0.9, 0.9, 0.05, 0.05, 0.05, 0.9, 0.9], atol=1e-5)  # the net's own reading is kept
+    with torch.no_grad():  # of headings equally free once widened, the one the net itself reads roomiest
+        net.head[-1].bias.copy_(torch.logit(torch.tensor([0.05, 0.1, 0.05, 0.05, 0.05, 0.15, 0.05])))
+    assert SafeController(Fixed(3), net, widen=1).act(obs, {}) == 5 and SafeController(Fixed(3), net).act(obs, {}) == 5
 
 
 def test_widened_is_the_least_over_the_neighbouring_headings():

@@ -128,8 +128,10 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
     (here the odometry memory and the clearance check), and its states are what round 1 learns from."""
     from safetensors.numpy import load_file
 
-    small = list(SMALL[:-2])  # the network comes from --init
+    small = list(SMALL[:-2])  # the network and round 0 come from --init
     assert SMALL[-2] == "--pose-width" and small[2:4] == ["--corr", CORR]
+    i = small.index("--steps")
+    del small[i : i + 2]
     out = tmp_path / "ds"
     servo = "@keep0.2@reach0.2@search8@safe:models/clearance-128@clear0.4"
     r = cli("pretrain", "--out", out, "--rounds", 1, "--init", pose_run, "--dagger-servo", servo, "--seed", 3, *small)
@@ -139,10 +141,18 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
     assert any(not np.array_equal(w0[k], v) for k, v in load_file(str(out / "model.safetensors")).items())
     ident = json.loads((out / "config.json").read_text())["identity"]
     assert ident["servo"] == servo and ident["init"] == str(pose_run.resolve()) and ident["model"]["width"] == 8
+    assert ident["servo_safe_weights"] and ident["init_weights"]
     d1 = np.load(out / "dagger" / "d1.npz")
     assert len(d1["x"]) == len(d1["pose"]) >= 1
+    bare = tmp_path / "bare"  # the same round driven by the bare regressor: a check that vetoes nearly every action changes the states
+    strict = servo.replace("@clear0.4", "@clear0.99")
+    for run, opts in ((bare, []), (tmp_path / "strict", ["--dagger-servo", strict])):
+        assert cli("pretrain", "--out", run, "--rounds", 1, "--init", pose_run, "--seed", 3, *opts, *small).returncode == 0
+    a, b = np.load(bare / "dagger" / "d1.npz")["pose"], np.load(tmp_path / "strict" / "dagger" / "d1.npz")["pose"]
+    assert a.shape != b.shape or not np.array_equal(a, b)
     for args, msg in ((("--dagger-servo", "mirror"), "starting with @"), (("--dagger-servo", "@bogus"), "unknown pose-regressor option"),
-                      (("--corr", "models/corr-128-ft4"), "reads the maps of"), (("--pose-width", 16), "drop --pose-width")):
+                      (("--corr", "models/corr-128-ft4"), "reads the maps of"), (("--pose-width", 16), "drop --pose-width"),
+                      (("--steps", 5), "drop --pose-width, --pose-inputs, --steps"), (("--init", "nope"), "--init nope does not exist")):
         rest = small[:2] + small[4:] if args[0] == "--corr" else small
         r = cli("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)

@@ -127,6 +127,27 @@ def test_seeds_group_across_a_field_added_later_with_default_none(tmp_path):
     assert method_key(str(tmp_path / "pretrain-lvs-s1"))[0] != k0  # another dataset: another row
 
 
+def test_seeds_of_pose_runs_started_from_each_seeds_own_regressor_group(tmp_path):
+    """``lvs pretrain --model pose --init`` records its init's weights hash, which differs for every
+    seed that starts from its own seed's regressor; the page still groups them into one row."""
+    import json
+
+    from eval.seeds import method_key
+
+    for seed in (0, 1):
+        init, d = tmp_path / f"pose-s{seed}", tmp_path / f"pose-ds-s1{seed}"
+        for run, ident in ((init, {"corr": "/c", "seed": seed}),
+                           (d, {"corr": "/c", "seed": 10 + seed, "init": str(init), "init_weights": f"{seed:016x}", "servo": "@mirror"})):
+            run.mkdir()
+            (run / "config.json").write_text(json.dumps({"kind": "lvs-pose", "identity": ident}))
+    (k0, label, _), (k1, _, _) = (method_key(str(tmp_path / f"pose-ds-s1{s}") + "@keep0.2") for s in (0, 1))
+    assert k0 == k1 and label == "pose-ds@keep0.2"
+    ident = json.loads((tmp_path / "pose-ds-s11" / "config.json").read_text())
+    ident["identity"]["servo"] = "@keep0.2"
+    (tmp_path / "pose-ds-s11" / "config.json").write_text(json.dumps(ident))
+    assert method_key(str(tmp_path / "pose-ds-s11") + "@keep0.2")[0] != k0  # another servo in DAgger: another row
+
+
 def test_seeds_scored_in_different_folders_are_one_row_across_them(report_inputs, tiny_datasets, tmp_path):
     """Each seed evaluated on its own: each folder's table has one seed, and one table above them
     groups the two, with each seed's rate as its own folder scored it."""

@@ -281,17 +281,13 @@ def load(run: Path, device: str = "cpu"):
 
 
 def widened(free: np.ndarray, k: int) -> np.ndarray:
-    """Each heading's free distance as the least over it and its ``k`` neighbours on each side: the
-    disc is 0.36 m wide, and an obstacle close beside it is mostly outside the image (@widenK)."""
-    if k <= 0:
-        return free
-    return np.array([free[max(0, a - k) : a + k + 1].min() for a in range(len(free))], dtype=free.dtype)
+    """Each heading's free distance as the least over it and its ``k`` neighbours on each side (@widenK)."""
+    return free if k <= 0 else np.array([free[max(0, a - k) : a + k + 1].min() for a in range(len(free))], dtype=free.dtype)
 
 
 class SafeController:
-    """``inner``'s action, unless the clearance net reads less than ``clear`` m free along it: then
-    the action nearest in heading with that much room, or the roomiest if none has. With ``widen``
-    K, an action's free distance is the least the net reads over it and K headings on each side."""
+    """``inner``'s action, unless the clearance net reads less than ``clear`` m free along it (with
+    ``widen`` K, :func:`widened`): then the nearest in heading with that much room, or the roomiest."""
 
     def __init__(self, inner, net, clear: float = 0.2, name: str | None = None, widen: int = 0):
         from lvs.proc import compile_default, compiled
@@ -315,8 +311,7 @@ class SafeController:
         self.inner.reset(episode)
 
     def _free(self, rgb: np.ndarray, threads: int | None = None) -> np.ndarray:
-        """The free distance (m) the net reads ahead along each action, on ``threads`` torch threads
-        (the caller's, when run on the second core: the same sums, so the same values)."""
+        """The free distance (m) the net reads along each action, on ``threads`` torch threads (lvs.proc.on_threads)."""
         import torch
 
         from lvs.proc import on_threads
@@ -339,14 +334,15 @@ class SafeController:
         free = job.result() if job is not None else None
         if isinstance(action, Motion) or int(action) == STOP:
             return action
-        self.last_free = free = self._free(observation["rgb"]) if free is None else free
-        free = widened(free, self.widen)
+        self.last_free = raw = self._free(observation["rgb"]) if free is None else free
+        free = widened(raw, self.widen)
         if free[action] >= self.clear:
             return action
         off = np.asarray(HEADING_OFFSETS)
         ok = np.flatnonzero(free >= self.clear)
         self.overrides += 1
-        new = int(np.argmax(free)) if len(ok) == 0 else int(ok[np.argmin(np.abs(off[ok] - off[action]))])
+        best = np.flatnonzero(free == free.max())  # none clear: the roomiest; of equal widened ones, the roomiest itself
+        new = int(best[np.argmax(raw[best])]) if len(ok) == 0 else int(ok[np.argmin(np.abs(off[ok] - off[action]))])
         if odometry is not None:  # the step executed is this one
             from lvs.geometry import STEP_FORWARD, move_pose
 

@@ -4,8 +4,9 @@ maps, trained on exact simulator labels, then on the states it drives into (DAgg
 1. Round 0: ``pairs`` first frames of fresh train-split start/goal pairs (``train.posedata``),
    ``steps`` AdamW steps of the smooth-L1 loss (beta 0.1) on sin / cos of alpha and psi and on
    log rho, batches of 128 with left-right mirror augmentation, a one-cycle learning rate.
-2. DAgger rounds 1..``rounds``: drive the last round's controller on ``dagger_episodes`` fresh
-   train-split episodes, label every state it visited, and train ``round_steps`` more steps from the
+   With ``init``, round 0 is that run's regressor instead.
+2. DAgger rounds 1..``rounds``: drive the last round's controller (bare, or with the ``servo``
+   options of the servo it will be deployed in) on ``dagger_episodes`` fresh train-split episodes, label every state it visited, and train ``round_steps`` more steps from the
    last weights on all the data so far (peak ``round_lr``). The closed-loop error is far larger than
    the first-frame error, which is why this helps: in the probe of session 26 that this module grew
    from, on ``val200-128``, one round took the servo to 64.0%, two to 66.0%, three to 65.0%
@@ -109,10 +110,14 @@ class PoseTrainConfig:
         for k in ("init", "servo"):  # the defaults: a run made before the options existed is the same run
             if not d[k]:
                 d.pop(k)
-        if self.init is not None:
-            import hashlib
+        import hashlib
+        import re
 
-            d["init_weights"] = hashlib.sha1((self.init / "model.safetensors").read_bytes()).hexdigest()[:16]
+        digest = lambda f: hashlib.sha1(f.read_bytes()).hexdigest()[:16] if f.exists() else None  # noqa: E731
+        if self.init is not None:
+            d["init_weights"] = digest(self.init / "model.safetensors")
+        if m := re.search(r"@safe:([^@]+)", self.servo):  # the DAgger rounds' clearance check: retrained in place, another run
+            d["servo_safe_weights"] = digest(Path(m.group(1)) / "model.safetensors")
         return d
 
 
@@ -120,12 +125,14 @@ def init_model(init: Path, corr: Path) -> dict:
     """The model config of ``--init``'s regressor, which must read ``corr``'s maps (the same weights)."""
     from train.pose import load_pose
     from train.posedata import estimator_key
+    from train.rundir import read_run_config
 
+    read_run_config(init, "--init")
     net = load_pose(init)
     own = Path(net.cfg.corr)
     own = init / own if not own.is_absolute() and not own.exists() and (init / own).exists() else own  # a shipped models/ pair
     if not own.exists() or estimator_key(own) != estimator_key(corr):
-        raise UserError(f"--init {init} reads the maps of {net.cfg.corr}, not of --corr {corr}; give the estimator it was trained on")
+        raise UserError(f"--init {init} reads the maps of {own}, not of --corr {corr}; give the estimator it was trained on")
     return asdict(net.cfg)
 
 

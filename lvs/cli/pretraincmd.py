@@ -85,8 +85,8 @@ def pretrain(
             raise UserError(f"--model pose has its own network and schedule (--pose-width, --lr, --round-lr); drop {', '.join(given)}")
         from train.posetrain import run as run_pose
 
-        if init is not None and (pose_width, pose_inputs) != (PM.width, PM.inputs):
-            raise UserError("--init gives the pose regressor its network; drop --pose-width and --pose-inputs")
+        if init is not None and (pose_width, pose_inputs, steps, lr) != (PM.width, PM.inputs, None, None):
+            raise UserError("--init gives the pose regressor its network and its round 0; drop --pose-width, --pose-inputs, --steps and --lr")
         rollout = None
         if dagger_servo:
             from eval.methods import make_controller
@@ -99,7 +99,7 @@ def pretrain(
                  checkpoint_every=pick(checkpoint_every, PT.checkpoint_every), init=init, servo=dagger_servo)
         res = cfg.model.resolution
         if rollout is not None and init is not None:
-            rollout(init)  # a bad --dagger-servo stops here, not after round 0
+            rollout(init)  # with --init a bad --dagger-servo stops here; without, at the first DAgger round
         typer.echo(str(run_pose(cfg, rollout)))
         return
     if model == "clearance":
