@@ -234,6 +234,13 @@ def is_pose_run(run: Path) -> bool:
         return False
 
 
+def estimator_of(run: Path, net) -> Path:
+    """The estimator ``net`` (the regressor of pose run ``run``) reads: ``corr`` as recorded, relative
+    to the working directory or else to the run folder (a shipped ``models/`` pair)."""
+    corr, run = Path(net.cfg.corr), Path(run)
+    return run / corr if not corr.is_absolute() and not corr.exists() and (run / corr).exists() else corr
+
+
 def load_pose(run: Path, device: str = "cpu"):
     """The regressor of a pose run folder (or one of its ``rounds/rK``), in eval mode."""
     from train.rundir import read_run_config, read_tensors

@@ -13,7 +13,7 @@ import numpy as np
 from lvs.controllers import Explanation
 from lvs.errors import UserError
 from lvs.geometry import HEADING_OFFSETS, K_ALPHA, K_BETA, MAX_TURN, STEP_FORWARD, nearest_action, unicycle_command
-from train.pose import CELLS, INPUTS, angles, ensemble, features, load_pose, mirror_mean, read_mirrored
+from train.pose import CELLS, INPUTS, angles, ensemble, estimator_of, features, load_pose, mirror_mean, read_mirrored
 
 
 def _output(forward, x, flipped=None):
@@ -79,8 +79,7 @@ class PoseController:
         groups: dict = {}  # (estimator weights, inputs) -> (estimator path, first run, nets), in the order first met
         for r in runs:
             net = load_pose(r, device)
-            corr = Path(net.cfg.corr)
-            corr = r / corr if not corr.is_absolute() and not corr.exists() and (r / corr).exists() else corr
+            corr = estimator_of(r, net)
             first = next(iter(groups.values()), (None, r, [net]))
             if net.cfg.resolution != first[2][0].cfg.resolution:
                 raise UserError(f"the pose ensemble's members must read images of one resolution: {r} reads {net.cfg.resolution}px, "

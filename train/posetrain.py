@@ -123,14 +123,13 @@ class PoseTrainConfig:
 
 def init_model(init: Path, corr: Path) -> dict:
     """The model config of ``--init``'s regressor, which must read ``corr``'s maps (the same weights)."""
-    from train.pose import load_pose
+    from train.pose import estimator_of, load_pose
     from train.posedata import estimator_key
     from train.rundir import read_run_config
 
     read_run_config(init, "--init")
     net = load_pose(init)
-    own = Path(net.cfg.corr)
-    own = init / own if not own.is_absolute() and not own.exists() and (init / own).exists() else own  # a shipped models/ pair
+    own = estimator_of(init, net)
     if not own.exists() or estimator_key(own) != estimator_key(corr):
         raise UserError(f"--init {init} reads the maps of {own}, not of --corr {corr}; give the estimator it was trained on")
     return asdict(net.cfg)
