@@ -219,11 +219,12 @@ def detector_suffix(det: tuple[float, float]) -> str:
     return (f"@box{det[0]:g}" if det[0] else "") + (f"@part{det[1]:g}" if det[1] else "")
 
 
-def safety_of(method: str) -> tuple[str, str | None, float, int]:
-    """``METHOD@safe:RUN[@clearD][@widenK]`` -> (METHOD, RUN, D, K): the clearance run that guards the
-    servo (``train.clearance.SafeController``), the free distance it keeps (0.2 m by default) and
-    how many neighbouring headings on each side an action's free distance is the least over (0)."""
-    keep, run, clear, widen = [], None, None, None
+def safety_of(method: str) -> tuple[str, str | None, float, int, int]:
+    """``METHOD@safe:RUN[@clearD][@widenK][@recallN]`` -> (METHOD, RUN, D, K, N): the clearance run that
+    guards the servo (``train.safe.SafeController``), the free distance it keeps (0.2 m by default),
+    how many neighbouring headings on each side an action's free distance is the least over (0) and
+    how many earlier steps' readings bound it too (``train.safe.ObstacleMemory``; 0)."""
+    keep, run, clear, widen, recall = [], None, None, None, None
     for i, part in enumerate(method.split("@")):
         if i and part.startswith("safe:"):
             run = part[5:]
@@ -233,29 +234,35 @@ def safety_of(method: str) -> tuple[str, str | None, float, int]:
             widen = int(m.group(1))
             if not 1 <= widen < NUM_ACTIONS:
                 raise UserError(f"@widen in {method!r} counts neighbouring headings; give 1 to {NUM_ACTIONS - 1}, e.g. @widen2")
+        elif i and (m := re.fullmatch(r"recall(\d+)", part)):
+            recall = int(m.group(1))
+            if recall < 1:
+                raise UserError(f"@recall in {method!r} counts earlier steps whose readings are remembered; give 1 or more, e.g. @recall10")
         else:
             keep.append(part)
-    for opt, val in (("@clear", clear), ("@widen", widen)):
+    for opt, val in (("@clear", clear), ("@widen", widen), ("@recall", recall)):
         if val is not None and run is None:
             raise UserError(f"{opt} in {method!r} sets how @safe:RUN checks the actions; add @safe:RUN (an `lvs pretrain --model clearance` run)")
     if run is not None and not run:
         raise UserError(f"@safe: in {method!r} needs a clearance run folder, e.g. @safe:models/clearance-128")
-    return "@".join(keep), run, 0.2 if clear is None else clear, widen or 0
+    return "@".join(keep), run, 0.2 if clear is None else clear, widen or 0, recall or 0
 
 
 def make_controller(method: str, resolution: int, seed: int = 0):
-    base, safe, clear, widen = safety_of(method)
+    base, safe, clear, widen, recall = safety_of(method)
     if safe is None:
         return _make_controller(method, resolution, seed)
-    from train.clearance import SafeController, load
+    from train.clearance import load
+    from train.safe import SafeController
 
     net = load(Path(safe))
     if net.cfg.resolution != resolution:
         raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; train a clearance run at that resolution")
     inner = _make_controller(base, resolution, seed)
-    name = f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else "") + (f"@widen{widen}" if widen else "")
-    return SafeController(inner, net, clear, name=name, widen=widen)
+    name = (f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else "") + (f"@widen{widen}" if widen else "")
+            + (f"@recall{recall}" if recall else ""))
+    return SafeController(inner, net, clear, name=name, widen=widen, recall=recall)
 
 
 def _make_controller(method: str, resolution: int, seed: int = 0):

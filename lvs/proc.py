@@ -52,7 +52,7 @@ _MIRROR_POOL: dict = {}  # pid -> the pool: a forked child makes its own (the pa
 def mirror_thread():
     """The process's one worker thread for a servo step's second core: the flipped side of a
     mirrored estimate (``lvs.estimator.Estimator.estimate_pair``) and the clearance check
-    (``train.clearance.SafeController``), or None where there is no second core for it (or
+    (``train.safe.SafeController``), or None where there is no second core for it (or
     ``LVS_MIRROR_THREAD=0``). Each job sets the thread's torch threads to its caller's (one, in a
     servo loop: ``use_servo_threads``), so its values are those of the same work done in line."""
     import os

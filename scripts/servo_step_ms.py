@@ -47,7 +47,8 @@ def main() -> None:
     import torch
 
     use_servo_threads()
-    from train.clearance import SafeController, load as load_clearance
+    from train.clearance import load as load_clearance
+    from train.safe import SafeController
     from train.poseservo import PoseController
 
     pose = PoseController.from_run([Path(r) for r in args.runs.split(",")])

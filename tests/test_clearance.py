@@ -107,7 +107,8 @@ def test_a_run_chooses_on_val_and_resumes_exactly(clearance_run):
 def test_the_safety_layer_keeps_clear_actions_and_replaces_blocked_ones(clearance_run):
     import torch
 
-    from train.clearance import SafeController, load
+    from train.clearance import load
+    from train.safe import SafeController
 
     net = load(clearance_run[0])
     with torch.no_grad():  # a net whose reading is known: the head's last layer reads only its bias
@@ -144,8 +145,78 @@ def test_the_safety_layer_keeps_clear_actions_and_replaces_blocked_ones(clearanc
     assert SafeController(Fixed(3), net, widen=1).act(obs, {}) == 5 and SafeController(Fixed(3), net).act(obs, {}) == 5
 
 
+def test_recall_bounds_an_action_by_what_earlier_readings_saw(clearance_run):
+    import torch
+
+    from train.clearance import load
+    from train.safe import SafeController
+
+    net = load(clearance_run[0])
+
+    def reads(free):  # the head's last layer reads only its bias
+        with torch.no_grad():
+            net.head[-1].weight.zero_()
+            net.head[-1].bias.copy_(torch.logit(torch.tensor(free)))
+
+    class Turn:
+        name, resolution, filter = "turn", 128, None
+
+        def __init__(self):
+            self.actions = []
+
+        def reset(self, episode):
+            pass
+
+        def act(self, obs, info):
+            return self.actions.pop(0)
+
+    obs = {"rgb": np.zeros((128, 128, 3), np.uint8)}
+    for recall, second in ((0, 0), (5, 2)):
+        inner = Turn()
+        guard = SafeController(inner, net, clear=0.4, recall=recall)
+        inner.actions = [6, 0]
+        reads([0.95, 0.95, 0.95, 0.3, 0.95, 0.95, 0.95])  # an obstacle 0.3 m ahead; the robot turns 45 degrees left, clear of it
+        assert guard.act(obs, {}) == 6
+        reads([0.95] * 7)  # now out of view; the hard right turn would drive back into it, 0.24 m away
+        assert guard.act(obs, {}) == second, recall  # remembered: the nearest heading clear of it (action 2, 0.28 m to its side)
+    guard.reset(None)
+    inner.actions = [0]
+    assert guard.act(obs, {}) == 0  # a new episode forgets
+
+
+def test_sweep_and_the_obstacle_memory_are_the_disc_geometry():
+    import math
+
+    from lvs.geometry import HEADING_OFFSETS
+    from lvs.scenes import ROBOT_RADIUS
+    from train.safe import RECALL_MAX, ObstacleMemory, sweep
+
+    free = sweep(np.array([[1.0, 0.0]]), (0.0, 0.0, 0.0))
+    assert math.isclose(free[3], 1.0 - ROBOT_RADIUS) and np.isinf(np.delete(free, 3)).all()  # 12 degrees off passes it by
+    assert np.isinf(sweep(np.array([[-0.5, 0.0]]), (0.0, 0.0, 0.0))).all()  # behind
+    assert np.isinf(sweep(np.zeros((0, 2)), (0.0, 0.0, 0.0))).all()
+    side = sweep(np.array([[0.5, 0.1]]), (0.0, 0.0, 0.0))[3]  # grazed: touches before its along-distance
+    assert math.isclose(side, 0.5 - math.sqrt(ROBOT_RADIUS ** 2 - 0.01))
+    mem = ObstacleMemory(2)
+    assert np.isinf(mem.free()).all()
+    reading = np.full(7, RECALL_MAX, np.float32)
+    reading[3] = 0.5
+    mem.add(reading)  # one point, 0.5 m + the radius ahead; the saturated headings place none
+    assert len(mem.frames[0]) == 1
+    mem.move(0.1, 0.0)
+    assert math.isclose(mem.free()[3], 0.4, abs_tol=1e-6)
+    mem.move(0.0, HEADING_OFFSETS[6])  # turned 45 degrees left: the hard right turn heads back at it
+    assert math.isclose(mem.free()[0], 0.4, abs_tol=1e-6) and np.isinf(mem.free()[2:]).all()
+    mem.add(np.full(7, 1.0, np.float32))
+    mem.add(np.full(7, 1.0, np.float32))  # two more steps: the first reading is forgotten
+    assert np.isinf(mem.free()).all()
+    mem.add(reading)
+    mem.reset()
+    assert np.isinf(mem.free()).all() and mem.pose == (0.0, 0.0, 0.0)
+
+
 def test_widened_is_the_least_over_the_neighbouring_headings():
-    from train.clearance import widened
+    from train.safe import widened
 
     free = np.array([1.0, 0.8, 0.1, 0.9, 0.95, 0.7, 0.3], np.float32)
     assert widened(free, 0) is free
@@ -169,10 +240,13 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
     for method, msg in ((f"oracle@safe:{tmp_path / 'none'}", "does not exist"), ("oracle@safe:models/pose-128", "not a trained clearance run"),
                         ("oracle@clear0.2", "add @safe:RUN"), ("oracle@widen2", "add @safe:RUN"),
                         (f"oracle@safe:{clr}@widen0", "give 1 to 6"), (f"oracle@safe:{clr}@widen7", "give 1 to 6"),
+                        ("oracle@recall5", "add @safe:RUN"), (f"oracle@safe:{clr}@recall0", "give 1 or more"),
                         (f"oracle@safe:{clr}", None)):
         if msg is None:
             assert make_controller(method, 128).name == f"oracle@safe:{clr.name}"
             assert make_controller(method + "@widen2", 128).widen == 2
+            assert make_controller(method + "@recall10", 128).memory.frames.maxlen == 10
+            assert make_controller(method + "@recall10", 128).name == f"oracle@safe:{clr.name}@recall10"
             continue
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)

@@ -298,7 +298,8 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
         np.testing.assert_allclose(b[..., :2][same], a[..., :2][same], atol=1e-2)
     # the pose regressor and the clearance check compile under LVS_COMPILE, and act as eager ones do
     from lvs.proc import COMPILE_ENV
-    from train.clearance import ClearanceModel, SafeController, build as build_clearance
+    from train.clearance import ClearanceModel, build as build_clearance
+    from train.safe import SafeController
     from train.pose import PoseConfig, build as build_pose
     from train.poseservo import PoseController
 

@@ -278,7 +278,8 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             out["pose_regressor_ms_batch1"] = round(median_ms(lambda: pose.net(pooled(np.zeros((1, resolution, resolution, 3), np.float32))), 50), 2)
         out["servo_step_ms_estimator_plus_pose"] = round(
             median_ms(lambda: pose.act({"rgb": imgs[next(k) % 128], "goal_rgb": imgs[128]}, {}), 50), 2)
-        from train.clearance import ClearanceModel, SafeController, build as build_clearance
+        from train.clearance import ClearanceModel, build as build_clearance
+        from train.safe import SafeController
 
         safe = SafeController(pose, build_clearance(ClearanceModel(resolution=resolution)).eval(), clear=2.0)  # @safe: never clear, always read
         out["servo_step_ms_estimator_plus_pose_safe"] = round(

@@ -1,5 +1,5 @@
 """A learned clearance check from the current RGB image alone (``lvs pretrain --model clearance``)
-and the safety layer it gives any discrete-action servo (``lvs eval --method METHOD@safe:RUN``).
+(the net ``lvs eval --method METHOD@safe:RUN`` reads; the safety layer is ``train.safe``).
 
 Most RGB-only failures are collisions: a misread bearing sends the robot into a wall or a door's
 edge (session 32: 48 of the 87 test failures of ``models/pose-128``). How far the robot can drive
@@ -11,9 +11,7 @@ random free poses of the train scenes (:func:`frames`), with a left-right mirror
 reversed) and colour permutation, gain and grey-scale augmentation, since the test textures are
 unseen.
 
-:class:`SafeController` wraps a controller: when the action it chooses has less than ``clear`` m
-predicted free ahead, it takes the action nearest in heading that has, or, if none has, the one with
-most room. Run folder: ``config.json`` + ``model.safetensors``, ``checkpoints/``, ``metrics.jsonl``,
+The safety layer it gives a servo (``@safe:RUN``) is ``train.safe.SafeController``. Run folder: ``config.json`` + ``model.safetensors``, ``checkpoints/``, ``metrics.jsonl``,
 ``tb/``; rerun the command to resume.
 """
 
@@ -278,73 +276,3 @@ def load(run: Path, device: str = "cpu"):
         raise UserError(f"{Path(run) / 'model.safetensors'} does not fit the clearance net of its config.json; "
                         "rerun the `lvs pretrain --model clearance` command that wrote it") from None
     return net.to(device).eval()
-
-
-def widened(free: np.ndarray, k: int) -> np.ndarray:
-    """Each heading's free distance as the least over it and its ``k`` neighbours on each side (@widenK)."""
-    return free if k <= 0 else np.array([free[max(0, a - k) : a + k + 1].min() for a in range(len(free))], dtype=free.dtype)
-
-
-class SafeController:
-    """``inner``'s action, unless the clearance net reads less than ``clear`` m free along it (with
-    ``widen`` K, :func:`widened`): then the nearest in heading with that much room, or the roomiest."""
-
-    def __init__(self, inner, net, clear: float = 0.2, name: str | None = None, widen: int = 0):
-        from lvs.proc import compile_default, compiled
-
-        self.inner, self.net, self.clear, self.widen = inner, net, float(clear), int(widen)
-        self._forward = net  # through torch.compile under lvs eval --compile
-        if compile_default():
-            import torch
-
-            self._forward = compiled(net, torch.zeros(1, 3, SIDE, SIDE), what="the clearance check")
-        self.name = name or f"{inner.name}@safe"
-        self.last_free: np.ndarray | None = None
-        self.overrides = 0  # steps where the action was changed, since construction
-
-    def __getattr__(self, item):  # resolution, explain, last_pose, …: the inner controller's
-        if item == "inner":
-            raise AttributeError(item)
-        return getattr(self.inner, item)
-
-    def reset(self, episode) -> None:
-        self.inner.reset(episode)
-
-    def _free(self, rgb: np.ndarray, threads: int | None = None) -> np.ndarray:
-        """The free distance (m) the net reads along each action, on ``threads`` torch threads (lvs.proc.on_threads)."""
-        import torch
-
-        from lvs.proc import on_threads
-
-        on_threads(threads)
-        with torch.no_grad():
-            return self._forward(self.net.tensor(pool(rgb)[None]))[0].numpy()
-
-    def act(self, observation: dict, info: dict):
-        import torch
-
-        from lvs.controllers import STOP, Motion
-        from lvs.proc import mirror_thread
-
-        odometry = getattr(self.inner, "filter", None)  # a pose servo's @odo / @commit: it moved by the action it chose
-        before = odometry.pose if odometry is not None else None
-        second = mirror_thread()  # the check reads only the current image: on the second core, beside the inner step
-        job = None if second is None else second.submit(self._free, observation["rgb"], torch.get_num_threads())
-        action = self.inner.act(observation, info)
-        free = job.result() if job is not None else None
-        if isinstance(action, Motion) or int(action) == STOP:
-            return action
-        self.last_free = raw = self._free(observation["rgb"]) if free is None else free
-        free = widened(raw, self.widen)
-        if free[action] >= self.clear:
-            return action
-        off = np.asarray(HEADING_OFFSETS)
-        ok = np.flatnonzero(free >= self.clear)
-        self.overrides += 1
-        best = np.flatnonzero(free == free.max())  # none clear: the roomiest; of equal widened ones, the roomiest itself
-        new = int(best[np.argmax(raw[best])]) if len(ok) == 0 else int(ok[np.argmin(np.abs(off[ok] - off[action]))])
-        if odometry is not None:  # the step executed is this one
-            from lvs.geometry import STEP_FORWARD, move_pose
-
-            odometry.pose = move_pose(before, STEP_FORWARD, HEADING_OFFSETS[new])
-        return new
