@@ -171,25 +171,25 @@ def test_recall_bounds_an_action_by_what_earlier_readings_saw(clearance_run):
             return self.actions.pop(0)
 
     obs = {"rgb": np.zeros((128, 128, 3), np.uint8)}
-    for recall, second in ((0, 0), (5, 2)):
+    for recall, second in ((0, 0), (5, 1)):
         inner = Turn()
         guard = SafeController(inner, net, clear=0.4, recall=recall)
         inner.actions = [6, 0]
         reads([0.95, 0.95, 0.95, 0.3, 0.95, 0.95, 0.95])  # an obstacle 0.3 m ahead; the robot turns 45 degrees left, clear of it
         assert guard.act(obs, {}) == 6
-        reads([0.95] * 7)  # now out of view; the hard right turn would drive back into it, 0.24 m away
-        assert guard.act(obs, {}) == second, recall  # remembered: the nearest heading clear of it (action 2, 0.28 m to its side)
+        reads([0.98] * 7)  # now out of view: the hard right turn would drive the centre within 0.08 m of where it was blocked
+        assert guard.act(obs, {}) == second, recall  # remembered: the nearest heading clear of it (action 1 passes 0.13 m beside it)
     guard.reset(None)
     inner.actions = [0]
     assert guard.act(obs, {}) == 0  # a new episode forgets
 
 
-def test_sweep_and_the_obstacle_memory_are_the_disc_geometry():
+def test_sweep_is_the_disc_geometry_and_the_memory_a_carved_grid():
     import math
 
     from lvs.geometry import HEADING_OFFSETS
     from lvs.scenes import ROBOT_RADIUS
-    from train.safe import RECALL_MAX, ObstacleMemory, sweep
+    from train.safe import RECALL_RADIUS, ObstacleMemory, sweep
 
     free = sweep(np.array([[1.0, 0.0]]), (0.0, 0.0, 0.0))
     assert math.isclose(free[3], 1.0 - ROBOT_RADIUS) and np.isinf(np.delete(free, 3)).all()  # 12 degrees off passes it by
@@ -197,22 +197,28 @@ def test_sweep_and_the_obstacle_memory_are_the_disc_geometry():
     assert np.isinf(sweep(np.zeros((0, 2)), (0.0, 0.0, 0.0))).all()
     side = sweep(np.array([[0.5, 0.1]]), (0.0, 0.0, 0.0))[3]  # grazed: touches before its along-distance
     assert math.isclose(side, 0.5 - math.sqrt(ROBOT_RADIUS ** 2 - 0.01))
-    mem = ObstacleMemory(2)
-    assert np.isinf(mem.free()).all()
-    reading = np.full(7, RECALL_MAX, np.float32)
-    reading[3] = 0.5
-    mem.add(reading)  # one point, 0.5 m + the radius ahead; the saturated headings place none
-    assert len(mem.frames[0]) == 1
+    mem = ObstacleMemory(1)
+    assert np.isinf(mem.free()).all() and mem.occupied().shape == (0, 2)
+    ahead = np.full(7, 1.0, np.float32)  # headings read RECALL_MAX free or more mark nothing occupied
+    ahead[3] = 0.5
+    mem.add(ahead)  # the centre can go 0.5 m straight ahead and no further: the cell beyond is occupied
+    assert np.allclose(mem.occupied(), [[0.5, 0.0]])
+    assert math.isclose(mem.free()[3], 0.5 - RECALL_RADIUS) and np.isinf(np.delete(mem.free(), 3)).all()
     mem.move(0.1, 0.0)
-    assert math.isclose(mem.free()[3], 0.4, abs_tol=1e-6)
-    mem.move(0.0, HEADING_OFFSETS[6])  # turned 45 degrees left: the hard right turn heads back at it
-    assert math.isclose(mem.free()[0], 0.4, abs_tol=1e-6) and np.isinf(mem.free()[2:]).all()
+    assert math.isclose(mem.free()[3], 0.4 - RECALL_RADIUS)
+    mem.move(0.1, -math.pi / 2)  # turned right and on: the cell is now 0.4 m ahead-left, off every heading's path
+    assert np.isinf(mem.free()).all() and len(mem.occupied()) == 1
     mem.add(np.full(7, 1.0, np.float32))
-    mem.add(np.full(7, 1.0, np.float32))  # two more steps: the first reading is forgotten
-    assert np.isinf(mem.free()).all()
-    mem.add(reading)
+    mem.add(np.full(7, 1.0, np.float32))  # two more readings that look elsewhere: the first one is forgotten
+    assert len(mem.occupied()) == 0
     mem.reset()
-    assert np.isinf(mem.free()).all() and mem.pose == (0.0, 0.0, 0.0)
+    mem.add(ahead)
+    mem.move(0.1, 0.0)
+    mem.add(np.full(7, 1.0, np.float32))  # a later view straight through the cell says it is free: carved
+    assert len(mem.occupied()) == 0 and np.isinf(mem.free()).all()
+    mem.reset()
+    assert mem.pose == (0.0, 0.0, 0.0) and len(mem.frames) == 0
+    assert HEADING_OFFSETS[3] == 0.0
 
 
 def test_widened_is_the_least_over_the_neighbouring_headings():
@@ -245,7 +251,7 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
         if msg is None:
             assert make_controller(method, 128).name == f"oracle@safe:{clr.name}"
             assert make_controller(method + "@widen2", 128).widen == 2
-            assert make_controller(method + "@recall10", 128).memory.frames.maxlen == 10
+            assert make_controller(method + "@recall10", 128).memory.frames.maxlen == 11  # this step and the last 10
             assert make_controller(method + "@recall10", 128).name == f"oracle@safe:{clr.name}@recall10"
             continue
         with pytest.raises(UserError, match=msg):

@@ -7,10 +7,11 @@ free ahead, as read from the current image, it takes the action nearest in headi
 none has, the one with most room. Two ways of reading an action's free distance more strictly:
 
 - ``widen`` K (:func:`widened`): the least over the action's heading and K neighbours on each side;
-- ``recall`` N (:class:`ObstacleMemory`): also the disc's sweep distance to the obstacles that the
-  readings of the last N steps placed, carried along by the odometry of the executed steps. The
-  collisions the check lets through are misreads of obstacles beside the robot, mostly out of its
-  90-degree view (README, session 42), which earlier frames saw ahead.
+- ``recall`` N (:class:`ObstacleMemory`): also how far the robot's centre can move before it nears
+  an obstacle that this step's reading and the last N steps' readings mark, on a grid carried along
+  by the odometry of the executed steps. The collisions the check lets through are misreads of
+  obstacles beside the robot, mostly out of its 90-degree view (README, session 42), which earlier
+  frames saw ahead.
 """
 
 from __future__ import annotations
@@ -23,8 +24,12 @@ import numpy as np
 from lvs.geometry import HEADING_OFFSETS, STEP_FORWARD, move_pose
 from lvs.scenes import ROBOT_RADIUS
 
-#: a heading read this free or more places no obstacle in the memory (the net's readings saturate at 1 m)
-RECALL_MAX = 0.9
+#: a heading read this free or more marks nothing occupied in the memory (the net's readings saturate at 1 m)
+RECALL_MAX = 0.95
+#: the memory's grid cell (m), the log-odds a reading adds to a cell it says is occupied and takes from one it says is free
+CELL, OCCUPIED, FREE = 0.05, 2.0, 1.0
+#: how near the robot's centre may come to an occupied cell of the memory (m)
+RECALL_RADIUS = 0.08
 
 
 def widened(free: np.ndarray, k: int) -> np.ndarray:
@@ -48,17 +53,23 @@ def sweep(points: np.ndarray, pose, radius: float = ROBOT_RADIUS) -> np.ndarray:
 
 
 class ObstacleMemory:
-    """Obstacle points placed by the clearance readings of the last ``steps`` steps, in the odometry
-    frame of the episode's first pose (the commanded steps, which the simulator executes exactly; on a
-    robot, wheel odometry over a metre or two). A heading read ``d`` < ``RECALL_MAX`` m free places
-    one point ``d`` + the robot's radius along it: the front of the disc where it would touch, which
-    lies in free space in front of the obstacle (a conservative place for it)."""
+    """What the clearance readings of the current step and the last ``steps`` ones say about the space
+    around the robot, kept in the odometry frame of the episode's first pose (the commanded steps,
+    which the simulator executes exactly; on a robot, wheel odometry over a metre or two).
 
-    def __init__(self, steps: int, radius: float = ROBOT_RADIUS):
+    The grid is of the robot's *centre* (configuration space), ``CELL`` m a side, in log-odds: a
+    reading of ``d`` m along a heading says the centre can travel its first ``d`` m (each cell it
+    passes is marked free, ``-FREE``) and, if ``d`` < ``RECALL_MAX``, no further (the cell beyond is
+    marked occupied, ``+OCCUPIED``). Later readings through a cell carve it free again, so a misread
+    does not outlive the views that contradict it. An action's remembered free distance is how far
+    the centre can move along its heading before coming within ``RECALL_RADIUS`` of an occupied cell
+    (:func:`sweep`)."""
+
+    def __init__(self, steps: int, radius: float = RECALL_RADIUS):
         if not (int(steps) == steps >= 1):
             raise ValueError(f"ObstacleMemory needs an integer number of steps >= 1, got {steps}")
         self.radius = float(radius)
-        self.frames: deque = deque(maxlen=int(steps))
+        self.frames: deque = deque(maxlen=int(steps) + 1)  # (pose, reading) of the current step and the last ``steps``
         self.reset()
 
     def reset(self) -> None:
@@ -68,18 +79,31 @@ class ObstacleMemory:
     def move(self, forward: float, heading_offset: float) -> None:
         self.pose = move_pose(self.pose, forward, heading_offset)
 
-    def free(self) -> np.ndarray:
-        """``(7,)``: each action's sweep distance to the remembered points from the current pose (inf where none)."""
-        pts = [f for f in self.frames if len(f)]
-        return sweep(np.concatenate(pts), self.pose, self.radius) if pts else np.full(len(HEADING_OFFSETS), np.inf)
-
     def add(self, free: np.ndarray) -> None:
-        """Remember the obstacles of one reading (``(7,)`` free distances along the actions' headings) from the current pose."""
-        x, y, th = self.pose
-        near = np.flatnonzero(np.asarray(free) < RECALL_MAX)
-        r = np.asarray(free, np.float64)[near] + self.radius
-        head = th + np.asarray(HEADING_OFFSETS)[near]
-        self.frames.append(np.stack([x + r * np.cos(head), y + r * np.sin(head)], 1))
+        """Remember one reading (``(7,)`` free distances along the actions' headings) from the current pose."""
+        self.frames.append((self.pose, np.asarray(free, np.float64)))
+
+    def occupied(self) -> np.ndarray:
+        """``(P, 2)``: the centres of the grid's occupied cells (log-odds above 0)."""
+        if not self.frames:
+            return np.zeros((0, 2))
+        poses = np.array([p for p, _ in self.frames])
+        d = np.stack([r for _, r in self.frames])  # (F, 7)
+        head = poses[:, 2:3] + np.asarray(HEADING_OFFSETS)  # (F, 7)
+        k = np.arange(0.0, RECALL_MAX, CELL / 2)
+        along = np.concatenate([np.broadcast_to(k, d.shape + k.shape), (d + CELL / 2)[..., None]], -1)  # (F, 7, K + 1)
+        weight = np.concatenate([np.where(k < d[..., None] - CELL, -FREE, 0.0), np.where(d < RECALL_MAX, OCCUPIED, 0.0)[..., None]], -1)
+        px = poses[:, 0, None, None] + along * np.cos(head)[..., None]
+        py = poses[:, 1, None, None] + along * np.sin(head)[..., None]
+        key = (np.round(px / CELL).astype(np.int64) << 32) + np.round(py / CELL).astype(np.int64)  # one int per cell
+        cells, inverse = np.unique(key.ravel(), return_inverse=True)
+        odds = np.bincount(inverse, weights=weight.ravel(), minlength=len(cells))
+        hit = cells[odds > 0]
+        return np.stack([(hit + (1 << 31)) >> 32, ((hit + (1 << 31)) & 0xFFFFFFFF) - (1 << 31)], 1) * CELL
+
+    def free(self) -> np.ndarray:
+        """``(7,)``: how far the centre can move along each action's heading from the current pose (inf where nothing is in its way)."""
+        return sweep(self.occupied(), self.pose, self.radius)
 
 
 class SafeController:
@@ -141,11 +165,11 @@ class SafeController:
             return action
         self.last_free = raw = self._free(observation["rgb"]) if free is None else free
         free = widened(raw, self.widen)
-        if self.memory is not None:  # what the last N steps saw, from here
+        if self.memory is not None:  # what this step and the last N saw, from here
+            self.memory.add(raw)
             free = np.minimum(free, self.memory.free())
         new = self._choose(int(action), raw, free)
         if self.memory is not None:
-            self.memory.add(raw)
             self.memory.move(STEP_FORWARD, HEADING_OFFSETS[new])
         if new != action and odometry is not None:  # the step executed is this one
             odometry.pose = move_pose(before, STEP_FORWARD, HEADING_OFFSETS[new])
