@@ -33,6 +33,8 @@ import numpy as np
 from lvs.geometry import move_pose, wrap
 
 SIGMA_DEG, OUTLIER, RADIUS, CELL, BINS, WINDOW_DEG = 6.0, 0.5, 6.0, 0.05, 360, 10.0
+#: GoalMemory(fuse=True) weighs a placement by the co-visible share over its read distance squared, floored here (m)
+FUSE_RHO_FLOOR = 0.2
 
 
 class GoalFilter:
@@ -140,16 +142,22 @@ class GoalMemory:
       turns at its sharpest for up to ``N`` doubted steps (8 steps of 45 degrees are one full
       circle), toward the side the reading points to, to look around for the goal; a reading it
       trusts ends the search. ``@reach`` alone follows the reading at once, and loses episodes the
-      memory-only servo won by circling near the placement (session 39)."""
+      memory-only servo won by circling near the placement (session 39).
+    - ``fuse`` (``@fuse``): the robot steers toward the mean of all the placements since the memory
+      was last cleared, each weighted by the map's co-visible share over the squared read distance
+      (floored at 0.2 m), on trusted readings as well as doubted ones, instead of following each
+      reading. Near the goal in the flat-shaded rooms the readings' bearings contradict each other
+      from step to step, and the robot chatters between its sharpest turns (session 43)."""
 
     def __init__(self, commit: float | None = None, k: int = 3, keep: float | None = None, reach: float | None = None,
-                 search: int | None = None):
+                 search: int | None = None, fuse: bool = False):
         if not ((commit is None or commit > 0) and (keep is None or 0 < keep < 1) and k >= 1 and (commit, keep) != (None, None)
                 and (reach is None or reach > 0) and (search is None or (reach is not None and int(search) == search >= 1))):
             raise ValueError(f"GoalMemory needs commit > 0 and/or 0 < keep < 1, k >= 1, reach > 0 and an integer search >= 1 "
                              f"with reach; got {commit}, {keep}, {k}, {reach}, {search}")
         self.commit, self.keep, self.k, self.reach = commit, keep, int(k), reach
         self.search = None if search is None else int(search)
+        self.fuse = bool(fuse)
         self.reset()
 
     def reset(self) -> None:
@@ -181,12 +189,13 @@ class GoalMemory:
             self.turned = 0
         self.committed = doubt and bool(self.points)
         if not self.committed and rho is not None:
-            self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi))
+            w = (1.0 if valid is None else max(float(valid), 1e-6)) / max(rho, FUSE_RHO_FLOOR) ** 2  # @fuse's weight
+            self.points.append((x + rho * math.cos(th + alpha), y + rho * math.sin(th + alpha), th + psi, w))
 
     def estimate(self) -> tuple[float, float] | None:
         if self.reading is None:
             return None
-        if not self.committed:
+        if not self.committed and not (self.fuse and self.points):
             return self.reading
         if self.turned:
             return self.side * math.pi / 2, self.side * math.pi / 2  # the sharpest turn toward ``side``
@@ -195,6 +204,9 @@ class GoalMemory:
         return wrap(math.atan2(gy - y, gx - x) - th), wrap(g_th - th)
 
     def _placed(self) -> tuple[float, float, float]:
-        """The goal pose the memory steers to: the mean of the last ``k`` placements."""
-        pts = np.asarray(self.points[-self.k :])
-        return float(pts[:, 0].mean()), float(pts[:, 1].mean()), math.atan2(np.sin(pts[:, 2]).mean(), np.cos(pts[:, 2]).mean())
+        """The goal pose the memory steers to: the mean of the last ``k`` placements, or with ``fuse``
+        the weighted mean of all of them."""
+        pts = np.asarray(self.points if self.fuse else self.points[-self.k :])
+        w = pts[:, 3] if self.fuse else np.ones(len(pts))
+        return (float(np.average(pts[:, 0], weights=w)), float(np.average(pts[:, 1], weights=w)),
+                math.atan2(float(np.average(np.sin(pts[:, 2]), weights=w)), float(np.average(np.cos(pts[:, 2]), weights=w))))

@@ -117,6 +117,7 @@ POSE_OPTIONS = ("@kalphaK (the unicycle law's K_alpha, 1 by default), @kbetaK (i
                 "@keepV (the same where the map's co-visible share is below V: the goal has left the view), "
                 "@reachR (with @commit / @keep: a placement come within R m of is spent, and the reading is followed again), "
                 "@searchN (with @reach: first turn at the sharpest for up to N steps to look for the goal; 8 are a full circle), "
+                "@fuse (with @commit / @keep: always steer to the weighted mean of the placements, not to the reading), "
                 "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
 
 
@@ -128,17 +129,20 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]] [@fuse]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
     its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.poseservo``)."""
     from train.poseservo import PoseController
 
     path, *opts = method.split("@")
     kw: dict = {}
     odo = None
-    mirror, num = False, {}  # num: @commitR, @keepV, @reachR, @kalphaK, @searchN
+    mirror, fuse, num = False, False, {}  # num: @commitR, @keepV, @reachR, @kalphaK, @searchN
     for o in opts:
         if o == "mirror":
             mirror = True
+            continue
+        if o == "fuse":
+            fuse = True
             continue
         if (mo := re.fullmatch(r"odo(\d+\.?\d*)?", o)) is not None:
             odo = float(mo.group(1) or 6.0)
@@ -171,6 +175,8 @@ def make_pose(method: str, resolution: int):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if reach is not None and (commit, keep) == (None, None):
         raise UserError(f"@reach in {method!r} spends the odometry memory's placements; add @keepV or @commitR")
+    if fuse and (commit, keep) == (None, None):
+        raise UserError(f"@fuse in {method!r} steers to the odometry memory's fused placements; add @keepV or @commitR, e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
     if odo is not None:
@@ -180,7 +186,7 @@ def make_pose(method: str, resolution: int):
     if (commit, keep) != (None, None):
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]))
+        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]), fuse=fuse)
     return ctrl
 
 

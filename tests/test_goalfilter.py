@@ -221,3 +221,27 @@ def test_pose_keep_doubts_exactly_the_steps_whose_map_sees_little_of_the_goal():
     for i, (share, committed, est, reading) in enumerate(seen):
         assert committed == (i > 0 and share < 0.3), (i, share, committed)
         assert (est == reading) == (not committed)
+
+
+def test_fuse_steers_to_the_weighted_mean_of_the_placements():
+    """``@fuse``: trusted readings are placed and the robot steers to their mean weighted by the
+    co-visible share over the read distance squared (floored at 0.2 m), not to the last reading; a
+    near, sure reading outweighs a far one, and a doubted reading is not placed."""
+    from eval.goalfilter import FUSE_RHO_FLOOR, GoalMemory
+
+    mem = GoalMemory(keep=0.2, fuse=True)
+    mem.update(0.0, 0.0, 1.0, 0.5)  # the goal 1 m ahead, weight 0.5
+    assert mem.estimate() == pytest.approx((0.0, 0.0), abs=1e-9)
+    mem.update(math.pi / 2, 0.0, 0.5, 0.5)  # then 0.5 m to the left, weight 2: the fused point is (0.2, 0.4)
+    a, p = mem.estimate()
+    assert a == pytest.approx(math.atan2(0.4, 0.2)) and len(mem.points) == 2
+    assert p == pytest.approx(0.0, abs=1e-9)  # both placements say the goal faces the robot's heading
+    plain = GoalMemory(keep=0.2)
+    plain.update(0.0, 0.0, 1.0, 0.5)
+    plain.update(math.pi / 2, 0.0, 0.5, 0.5)
+    assert plain.estimate() == (math.pi / 2, 0.0)  # without @fuse a trusted reading leads
+    mem.update(-1.0, 0.0, 3.0, 0.05)  # doubted (share below keep): steered by the memory, not placed
+    assert mem.committed and len(mem.points) == 2 and mem.estimate()[0] == pytest.approx(a)
+    mem.reset()
+    mem.update(0.3, 0.1, 0.05, 0.4)
+    assert mem.points[0][3] == pytest.approx(0.4 / FUSE_RHO_FLOOR ** 2)

@@ -315,7 +315,8 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
             steps = {"pose": fpose, "pose_safe": SafeController(fpose, safe.net, clear=2.0),
                      "pose_ensemble3_safe": SafeController(fens, safe.net, clear=2.0),
                      "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0),
-                     "pose_ensemble3_mirror_safe": SafeController(fens_mirror, safe.net, clear=2.0)}
+                     "pose_ensemble3_mirror_safe": SafeController(fens_mirror, safe.net, clear=2.0),
+                     "pose_ensemble3_mirror_safe_recall30": SafeController(fens_mirror, safe.net, clear=2.0, recall=30)}  # + @recall30's grid
         finally:
             os.environ.pop(COMPILE_ENV) if before is None else os.environ.update({COMPILE_ENV: before})
         out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
