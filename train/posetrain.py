@@ -93,6 +93,10 @@ class PoseTrainConfig:
         self.model = PoseConfig.from_dict({**asdict(self.model), "resolution": res, "corr": str(self.corr)})
         if self.servo and not self.servo.startswith("@"):
             raise UserError(f"--dagger-servo is a method's options, starting with @ (e.g. @mirror@keep0.2), not {self.servo!r}")
+        for flag, path in (("--out", self.out), ("--init", self.init)):
+            if self.servo and path is not None and ("@" in str(path) or "+" in str(path)):
+                raise UserError(f"{flag} {path} holds @ or +, which --dagger-servo's method string would read as options or an "
+                                "ensemble; give a folder name without them")
         if self.init is not None:
             self.init = Path(self.init)
             self.model = PoseConfig.from_dict({**init_model(self.init, self.corr), "resolution": res, "corr": str(self.corr)})
