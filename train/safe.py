@@ -16,7 +16,6 @@ none has, the one with most room. Two ways of reading an action's free distance 
 
 from __future__ import annotations
 
-import math
 from collections import deque
 
 import numpy as np
