@@ -162,7 +162,7 @@ class GoalMemory:
 
     def reset(self) -> None:
         self.pose = (0.0, 0.0, 0.0)
-        self.points: list[tuple[float, float, float]] = []
+        self.points: list[tuple[float, float, float, float]] = []  # (x, y, goal heading, @fuse's weight) in the odometry frame
         self.reading: tuple[float, float] | None = None
         self.committed = False  # the last update steered by the memory
         self.turned = 0  # @search: the doubted steps turned so far at the reached placement

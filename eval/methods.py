@@ -176,7 +176,8 @@ def make_pose(method: str, resolution: int):
     if reach is not None and (commit, keep) == (None, None):
         raise UserError(f"@reach in {method!r} spends the odometry memory's placements; add @keepV or @commitR")
     if fuse and (commit, keep) == (None, None):
-        raise UserError(f"@fuse in {method!r} steers to the odometry memory's fused placements; add @keepV or @commitR, e.g. @keep0.2@fuse")
+        raise UserError(f"@fuse in {method!r} steers to the odometry memory's fused placements: it needs @keepV or @commitR "
+                        "(not @odo), e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
     if odo is not None:

@@ -182,6 +182,12 @@ def test_recall_bounds_an_action_by_what_earlier_readings_saw(clearance_run):
     guard.reset(None)
     inner.actions = [0]
     assert guard.act(obs, {}) == 0  # a new episode forgets
+    from lvs.controllers import Motion
+    from lvs.geometry import move_pose
+
+    guard.reset(None)
+    inner.actions = [Motion(0.5, 2.0)]  # a continuous step: the memory moves as the env executes it, clipped
+    assert guard.act(obs, {}) == Motion(0.5, 2.0) and guard.memory.pose == move_pose((0.0, 0.0, 0.0), 0.1, math.pi / 4)
 
 
 def test_sweep_is_the_disc_geometry_and_the_memory_a_carved_grid():
@@ -191,6 +197,7 @@ def test_sweep_is_the_disc_geometry_and_the_memory_a_carved_grid():
     from lvs.scenes import ROBOT_RADIUS
     from train.safe import RECALL_RADIUS, ObstacleMemory, sweep
 
+    assert HEADING_OFFSETS[3] == 0.0  # action 3 drives straight ahead
     free = sweep(np.array([[1.0, 0.0]]), (0.0, 0.0, 0.0))
     assert math.isclose(free[3], 1.0 - ROBOT_RADIUS) and np.isinf(np.delete(free, 3)).all()  # 12 degrees off passes it by
     assert np.isinf(sweep(np.array([[-0.5, 0.0]]), (0.0, 0.0, 0.0))).all()  # behind
@@ -206,7 +213,7 @@ def test_sweep_is_the_disc_geometry_and_the_memory_a_carved_grid():
     assert math.isclose(mem.free()[3], 0.5 - RECALL_RADIUS) and np.isinf(np.delete(mem.free(), 3)).all()
     mem.move(0.1, 0.0)
     assert math.isclose(mem.free()[3], 0.4 - RECALL_RADIUS)
-    mem.move(0.1, -math.pi / 2)  # turned right and on: the cell is now 0.4 m ahead-left, off every heading's path
+    mem.move(0.1, -math.pi / 2)  # turned right and on: the cell is now 0.4 m to the left and 0.1 m behind, off every heading's path
     assert np.isinf(mem.free()).all() and len(mem.occupied()) == 1
     mem.add(np.full(7, 1.0, np.float32))
     mem.add(np.full(7, 1.0, np.float32))  # two more readings that look elsewhere: the first one is forgotten
@@ -218,7 +225,6 @@ def test_sweep_is_the_disc_geometry_and_the_memory_a_carved_grid():
     assert len(mem.occupied()) == 0 and np.isinf(mem.free()).all()
     mem.reset()
     assert mem.pose == (0.0, 0.0, 0.0) and len(mem.frames) == 0
-    assert HEADING_OFFSETS[3] == 0.0
 
 
 def test_widened_is_the_least_over_the_neighbouring_headings():

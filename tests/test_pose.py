@@ -198,7 +198,7 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
                         (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one"),
                         (f"{pose_run}@reach0.2", "add @keepV or @commitR"), (f"{pose_run}@keep0.2@reach0", "@reach's distance must be positive"),
                         (f"{pose_run}@keep0.2@search8", "add @reachR"), (f"{pose_run}@keep0.2@reach0.2@search2.5", "positive integer"),
-                        (f"{pose_run}@fuse", "add @keepV or @commitR, e.g. @keep0.2@fuse")):
+                        (f"{pose_run}@fuse", "it needs @keepV or @commitR"), (f"{pose_run}@odo@fuse", r"\(not @odo\)")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
     assert make_controller(f"{pose_run}@keep0.2@fuse", 128).filter.fuse

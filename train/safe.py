@@ -20,7 +20,7 @@ from collections import deque
 
 import numpy as np
 
-from lvs.geometry import HEADING_OFFSETS, STEP_FORWARD, move_pose
+from lvs.geometry import HEADING_OFFSETS, MAX_TURN, STEP_FORWARD, move_pose
 from lvs.scenes import ROBOT_RADIUS
 
 #: a heading read this free or more marks nothing occupied in the memory (the net's readings saturate at 1 m)
@@ -57,12 +57,16 @@ class ObstacleMemory:
     which the simulator executes exactly; on a robot, wheel odometry over a metre or two).
 
     The grid is of the robot's *centre* (configuration space), ``CELL`` m a side, in log-odds: a
-    reading of ``d`` m along a heading says the centre can travel its first ``d`` m (each cell it
-    passes is marked free, ``-FREE``) and, if ``d`` < ``RECALL_MAX``, no further (the cell beyond is
-    marked occupied, ``+OCCUPIED``). Later readings through a cell carve it free again, so a misread
+    reading of ``d`` m along a heading says the centre can travel its first ``d`` m and, if ``d`` <
+    ``RECALL_MAX``, no further. The ray is sampled every ``CELL / 2`` m up to ``d - CELL``, and each
+    sample takes ``FREE`` from the cell it rounds to (so a cell a ray crosses loses one to three
+    votes, as the ray lines up with the grid); the cell at ``d + CELL / 2`` gains ``OCCUPIED``. Later
+    readings through a cell carve it free again (one or two views, as they line up), so a misread
     does not outlive the views that contradict it. An action's remembered free distance is how far
     the centre can move along its heading before coming within ``RECALL_RADIUS`` of an occupied cell
-    (:func:`sweep`)."""
+    (:func:`sweep`). The current step's own reading is in the grid too, so along the heading it read
+    the bound is a few centimetres below the reading itself (``d + CELL / 2 - RECALL_RADIUS``, up to
+    the cell's rounding), and a near obstacle also bounds the headings beside it."""
 
     def __init__(self, steps: int, radius: float = RECALL_RADIUS):
         if not (int(steps) == steps >= 1):
@@ -159,8 +163,8 @@ class SafeController:
         action = self.inner.act(observation, info)
         free = job.result() if job is not None else None
         if isinstance(action, Motion) or int(action) == STOP:
-            if isinstance(action, Motion) and self.memory is not None:
-                self.memory.move(action.forward, action.heading_offset)
+            if isinstance(action, Motion) and self.memory is not None:  # as the env executes it (ServoNavEnv.step_motion's clips)
+                self.memory.move(float(np.clip(action.forward, 0.0, STEP_FORWARD)), float(np.clip(action.heading_offset, -MAX_TURN, MAX_TURN)))
             return action
         self.last_free = raw = self._free(observation["rgb"]) if free is None else free
         free = widened(raw, self.widen)
