@@ -128,15 +128,14 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
                       "search": ("@search's step count must be a positive integer", "@search8")}
 
 
-def make_pose(method: str, resolution: int):
-    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]] [@fuse]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
-    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.poseservo``)."""
-    from train.poseservo import PoseController
-
-    path, *opts = method.split("@")
+def pose_options(method: str) -> dict:
+    """Check and read ``make_pose``'s options (everything after the first ``@``) without loading a run,
+    so a bad ``--dagger-servo`` stops before any training. Returns the law's keywords (``kw``),
+    ``mirror``, ``fuse``, ``odo`` (sigma or None) and ``num`` (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``)."""
+    _, *opts = method.split("@")
     kw: dict = {}
     odo = None
-    mirror, fuse, num = False, False, {}  # num: @commitR, @keepV, @reachR, @kalphaK, @searchN
+    mirror, fuse, num = False, False, {}
     for o in opts:
         if o == "mirror":
             mirror = True
@@ -162,15 +161,7 @@ def make_pose(method: str, resolution: int):
         kw["k_beta" if m.group(1) == "kbeta" else "max_turn"] = float(m.group(2)) if m.group(1) == "kbeta" else math.radians(float(m.group(2)))
     if not 0 < kw.get("max_turn", 0.1) <= math.pi / 4:
         raise UserError(f"@turn out of range in {method!r}: need 0 < @turn <= 45")
-    ctrl = PoseController.from_run([Path(r) for r in path.split("+")], **kw)
-    if ctrl.resolution != resolution:
-        raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
-                        f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
-    ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
-    ctrl.mirror = mirror
     commit, keep, reach = num.get("commit"), num.get("keep"), num.get("reach")
-    if "kalpha" in num:
-        ctrl.k_alpha = num["kalpha"]
     if odo is not None and (commit, keep) != (None, None):
         raise UserError(f"@odo and @commit / @keep in {method!r} are two ways of steering by the odometry; use one")
     if reach is not None and (commit, keep) == (None, None):
@@ -180,15 +171,49 @@ def make_pose(method: str, resolution: int):
                         "(not @odo), e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
-    if odo is not None:
+    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "num": num}
+
+
+def make_pose(method: str, resolution: int):
+    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]] [@fuse]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.poseservo``)."""
+    from train.poseservo import PoseController
+
+    path, *opts = method.split("@")
+    po = pose_options(method)
+    num = po["num"]
+    ctrl = PoseController.from_run([Path(r) for r in path.split("+")], **po["kw"])
+    if ctrl.resolution != resolution:
+        raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
+                        f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
+    ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
+    ctrl.mirror = po["mirror"]
+    if "kalpha" in num:
+        ctrl.k_alpha = num["kalpha"]
+    if po["odo"] is not None:
         from eval.goalfilter import GoalFilter
 
-        ctrl.filter = GoalFilter(odo)
+        ctrl.filter = GoalFilter(po["odo"])
+    commit, keep, reach = num.get("commit"), num.get("keep"), num.get("reach")
     if (commit, keep) != (None, None):
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]), fuse=fuse)
+        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]), fuse=po["fuse"])
     return ctrl
+
+
+def check_pose_servo(options: str, resolution: int) -> None:
+    """Check a pose servo's options (``--dagger-servo``, e.g. ``@mirror@keep0.2@safe:RUN``) before any
+    training: the pose options and, with ``@safe:RUN``, that RUN is a clearance run of this resolution."""
+    base, safe, *_ = safety_of("RUN" + options)
+    pose_options(base)
+    if safe is not None:
+        from train.clearance import load
+
+        net = load(Path(safe))
+        if net.cfg.resolution != resolution:
+            raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the pose "
+                            f"regressor reads {resolution}x{resolution}; train a clearance run at that resolution")
 
 
 def make_pose_ensemble(method: str, resolution: int):

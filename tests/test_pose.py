@@ -156,6 +156,10 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
         r = cli("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not (tmp_path / "bad").exists()
+    for opts, msg in (("@bogus", "unknown pose-regressor option"), ("@mirror@safe:nope", "nope")):  # no --init: caught before round 0 trains
+        r = cli("pretrain", "--out", tmp_path / "bad", *small, "--dagger-servo", opts)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (opts, r.stderr)
+    assert not (tmp_path / "bad").exists()
     r = cli("pretrain", "--out", tmp_path / "bad@x", "--init", pose_run, *small, "--dagger-servo", "@mirror")  # a method string would split it
     assert r.returncode == 2 and "holds @ or +" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert not (tmp_path / "bad@x").exists()

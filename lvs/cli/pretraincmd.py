@@ -98,8 +98,10 @@ def pretrain(
                  round_lr=round_lr, device=device, seed=seed, eval_every=pick(eval_every, PT.eval_every),
                  checkpoint_every=pick(checkpoint_every, PT.checkpoint_every), init=init, servo=dagger_servo)
         res = cfg.model.resolution
-        if rollout is not None and init is not None:
-            rollout(init)  # with --init a bad --dagger-servo stops here; without, at the first DAgger round
+        if rollout is not None:
+            from eval.methods import check_pose_servo
+
+            check_pose_servo(dagger_servo, res)  # a bad --dagger-servo stops here, before round 0 trains
         typer.echo(str(run_pose(cfg, rollout)))
         return
     if model == "clearance":
