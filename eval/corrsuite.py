@@ -8,6 +8,8 @@ frame of the dataset is one pair (its current view, its episode's goal view). Me
 within 1 / 3 / 5 px, validity IoU, coverage, precision, and the error of the 16 x 16 pooled maps the
 policy effectively reads; and milliseconds per pair at batch 1 on this machine, frames in episode
 order, so the learned estimator reuses its goal features within an episode as it does when servoing.
+The same metrics are also given per scene family (corridor, textured, flat-shaded), since an
+estimator's failures concentrate where walls carry no texture.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ def run(cfg) -> dict:
 
     from lvs.correspondence import colorize, estimate_errors, finish_errors
     from lvs.dataset import check_view_goals, dataset_id, dataset_meta
+    from lvs.scenes import parse_scene_id
     from train.data import TrainData
 
     meta = dataset_meta(cfg.dataset)
@@ -87,22 +90,25 @@ def run(cfg) -> dict:
     results = {"suite": "corr", "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
                "dataset_id": dataset_id(cfg.dataset), "resolution": data.resolution, "frames": int(len(frames)),
                "episodes": int(len(np.unique(data.episode[frames]))), "methods": {}}
+    family = [parse_scene_id(e["scene"])[0] for e in meta["episodes"]]  # the dataset's episode index -> its scene family
     examples = frames[np.linspace(0, len(frames) - 1, 4).astype(int)]
     tiles: dict[str, list] = {"rgb": [data.rgb[i] for i in examples], "goal": [data.goal_rgb[data.goal_of[i]] for i in examples],
                               "GT": [colorize(data.corr[i].astype(np.float32)) for i in examples]}
     for m in cfg.methods:
-        acc, secs = [], 0.0
+        acc, secs, by_family = [], 0.0, {}
         for i in tqdm(frames, desc=f"corr {m}", unit="pair", file=sys.stderr, dynamic_ncols=True):
             rgb, goal = data.rgb[i], data.goal_rgb[data.goal_of[i]]
             t0 = time.perf_counter()
             pred = est[m](rgb, goal)
             secs += time.perf_counter() - t0
             acc.append(estimate_errors(pred[None], data.corr[i][None].astype(np.float32)))
+            by_family.setdefault(family[int(data.episode[i])], []).append(acc[-1])
             if i in examples:
                 tiles.setdefault(m, []).append(colorize(pred))
         summary = finish_errors(acc)
         summary["ms_per_pair"] = 1000.0 * secs / len(frames)
         summary["method"] = m
+        summary["by_family"] = {f: finish_errors(v) for f, v in sorted(by_family.items())}
         results["methods"][m] = summary
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "results.json").write_text(json.dumps(results, indent=1))
@@ -111,21 +117,41 @@ def run(cfg) -> dict:
     return results
 
 
+def _epe(r: dict) -> str:
+    """Mean / median end-point error, or a dash where the method marked no pixel that GT marks valid."""
+    return "—" if r["epe_median_px"] != r["epe_median_px"] else f"{r['epe_px']:.2f} / {r['epe_median_px']:.2f}"
+
+
 def table_rows(results: dict) -> list[list[str]]:
     """The suite's table, header first (also the results page's)."""
     rows = [["method", "EPE px (mean / median)", "<1 / <3 / <5 px", "valid IoU", "coverage", "precision", "16x16 pooled EPE px", "ms / pair"]]
     for m, r in results["methods"].items():
-        rows.append([m, f"{r['epe_px']:.2f} / {r['epe_median_px']:.2f}", f"{100 * r['within_1px']:.0f} / {100 * r['within_3px']:.0f} / "
+        rows.append([m, _epe(r), f"{100 * r['within_1px']:.0f} / {100 * r['within_3px']:.0f} / "
                      f"{100 * r['within_5px']:.0f}%", f"{r['valid_iou']:.3f}", f"{r['coverage']:.3f}", f"{r['precision']:.3f}",
                      f"{r['pooled16_epe_px']:.2f}", f"{r['ms_per_pair']:.1f}"])
     return rows
 
 
+def family_rows(results: dict) -> list[list[str]]:
+    """The suite's metrics per scene family, header first (runs from before the breakdown have none)."""
+    rows = [["method", "family", "pairs", "EPE px (mean / median)", "<3 px", "valid IoU", "coverage", "precision", "16x16 pooled EPE px"]]
+    for m, r in results["methods"].items():
+        for f, e in r.get("by_family", {}).items():
+            rows.append([m, f, str(e["pairs"]), _epe(e), f"{100 * e['within_3px']:.0f}%",
+                         f"{e['valid_iou']:.3f}", f"{e['coverage']:.3f}", f"{e['precision']:.3f}", f"{e['pooled16_epe_px']:.2f}"])
+    return rows
+
+
+def _table(rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(rows[0])] + ["| " + " | ".join(r) + " |" for r in rows[1:]]
+
+
 def markdown(results: dict) -> str:
-    rows = table_rows(results)
     lines = [f"Correspondence from RGB alone on {results['frames']} frames of `{results['dataset']}` "
-             f"({results['split']} split, {results['resolution']}x{results['resolution']}).", "",
-             "| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(rows[0])] + ["| " + " | ".join(r) + " |" for r in rows[1:]]
+             f"({results['split']} split, {results['resolution']}x{results['resolution']}).", "", *_table(table_rows(results))]
+    fam = family_rows(results)
+    if len(fam) > 1:
+        lines += ["", "By scene family:", "", *_table(fam)]
     return "\n".join(lines) + "\n"
 
 

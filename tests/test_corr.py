@@ -155,8 +155,16 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert list(res["methods"]) == ["dis", "sift", f"corr:{corr_run}"] and res["suite"] == "corr"
+    from lvs.dataset import dataset_meta
+
+    families = {e["scene"].rpartition("_")[0] for e in dataset_meta(test)["episodes"]}
     for m in res["methods"].values():
         assert 0 <= m["valid_iou"] <= 1 and m["ms_per_pair"] > 0 and m["pooled16_epe_px"] >= 0
+        fam = m["by_family"]  # the same metrics per scene family: the frames split among them, the mean between theirs
+        assert set(fam) == families and sum(f["pairs"] for f in fam.values()) == m["pairs"] == res["frames"]
+        epe = [f["epe_px"] for f in fam.values()]
+        assert min(epe) - 1e-9 <= m["epe_px"] <= max(epe) + 1e-9
+    assert "By scene family" in (tmp_path / "ev" / "results.md").read_text()
     assert (tmp_path / "ev" / "corr_examples.png").exists()
     r = cli("report", "page", tmp_path / "ev", corr_run, "--out", tmp_path / "report")  # the results page shows the table
     assert r.returncode == 0, r.stderr
