@@ -8,8 +8,8 @@ frame of the dataset is one pair (its current view, its episode's goal view). Me
 within 1 / 3 / 5 px, validity IoU, coverage, precision, and the error of the 16 x 16 pooled maps the
 policy effectively reads; and milliseconds per pair at batch 1 on this machine, frames in episode
 order, so the learned estimator reuses its goal features within an episode as it does when servoing.
-The same metrics are also given per scene family (corridor, textured, flat-shaded), since an
-estimator's failures concentrate where walls carry no texture.
+The same metrics are also given per scene family (``corridor``, ``textured`` and ``nontextured``,
+the flat-shaded rooms), since an estimator's failures concentrate where walls carry no texture.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def run(cfg) -> dict:
     results = {"suite": "corr", "split": meta["split"], "seed": cfg.seed, "dataset": str(cfg.dataset),
                "dataset_id": dataset_id(cfg.dataset), "resolution": data.resolution, "frames": int(len(frames)),
                "episodes": int(len(np.unique(data.episode[frames]))), "methods": {}}
-    family = [parse_scene_id(e["scene"])[0] for e in meta["episodes"]]  # the dataset's episode index -> its scene family
+    family = {int(e.get("episode_index", i)): parse_scene_id(e["scene"])[0] for i, e in enumerate(meta["episodes"])}
     examples = frames[np.linspace(0, len(frames) - 1, 4).astype(int)]
     tiles: dict[str, list] = {"rgb": [data.rgb[i] for i in examples], "goal": [data.goal_rgb[data.goal_of[i]] for i in examples],
                               "GT": [colorize(data.corr[i].astype(np.float32)) for i in examples]}

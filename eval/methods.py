@@ -205,11 +205,17 @@ def make_pose(method: str, resolution: int):
 def check_pose_servo(options: str, resolution: int) -> None:
     """Check a pose servo's options (``--dagger-servo``, e.g. ``@mirror@keep0.2@safe:RUN``) before any
     training: the pose options and, with ``@safe:RUN``, that RUN is a clearance run of this resolution."""
-    base, safe, *_ = safety_of("RUN" + options)
-    pose_options(base)
+    try:
+        base, safe, *_ = safety_of("RUN" + options)
+        pose_options(base)
+    except UserError as e:  # the messages quote the method string: show the user's own options
+        raise UserError(f"--dagger-servo: {str(e).replace(chr(39) + 'RUN', chr(39))}") from None
     if safe is not None:
         from train.clearance import load
 
+        if not Path(safe).is_dir():
+            raise UserError(f"--dagger-servo's @safe:{safe} does not exist; give a clearance run folder "
+                            "(`lvs pretrain --model clearance --out RUN`), e.g. @safe:models/clearance-128")
         net = load(Path(safe))
         if net.cfg.resolution != resolution:
             raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the pose "

@@ -190,9 +190,12 @@ def build(runs: list[tuple[Path, dict]], scored: list[tuple[Path, dict]], chosen
         where = "" if i < len(scored) else f" - {r.get('split')} split, {r['dataset']}: chooses, not a score"
         blocks.append(("h2", f"{SUITE_TITLES.get(r.get('suite'), 'Evaluation')} ({p.name}){where}"))
         if r.get("suite") == "corr":
-            from eval.corrsuite import table_rows
+            from eval.corrsuite import family_rows, table_rows
 
             blocks.append(("table", table_rows(r)))
+            if len(fam := family_rows(r)) > 1:
+                blocks.append(("p", "By scene family (nontextured = the flat-shaded rooms):"))
+                blocks.append(("table", fam))
         else:
             blocks.append(("table", eval_table(r)))
         dst = out / "assets" / p.name

@@ -170,6 +170,7 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "report" / "README.md").read_text()
     assert "Correspondence from RGB alone" in page and "16x16 pooled EPE px" in page and "corr_examples.png" in page
+    assert "By scene family" in page and f"| corr:{corr_run} | {sorted(families)[0]} |" in page
     # and the estimator's run: what chose its best/ and the pooled error there, which the run's metrics hold
     ev = [json.loads(x) for x in (corr_run / "metrics.jsonl").read_text().splitlines() if "val_pooled16_epe_px" in x]
     best = min(ev, key=lambda x: x["val_pooled16_epe_px"])

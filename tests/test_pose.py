@@ -156,7 +156,8 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
         r = cli("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
     assert not (tmp_path / "bad").exists()
-    for opts, msg in (("@bogus", "unknown pose-regressor option"), ("@mirror@safe:nope", "nope")):  # no --init: caught before round 0 trains
+    for opts, msg in (("@bogus", "--dagger-servo: unknown pose-regressor option @bogus in '@bogus'"),
+                      ("@mirror@safe:nope", "@safe:nope does not exist; give a clearance run folder")):  # no --init: caught before round 0 trains
         r = cli("pretrain", "--out", tmp_path / "bad", *small, "--dagger-servo", opts)
         assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (opts, r.stderr)
     assert not (tmp_path / "bad").exists()
