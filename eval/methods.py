@@ -206,10 +206,10 @@ def check_pose_servo(options: str, resolution: int) -> None:
     """Check a pose servo's options (``--dagger-servo``, e.g. ``@mirror@keep0.2@safe:RUN``) before any
     training: the pose options and, with ``@safe:RUN``, that RUN is a clearance run of this resolution."""
     try:
-        base, safe, *_ = safety_of("RUN" + options)
+        base, safe, *_ = safety_of(options)  # a method string with no run: its messages quote the options alone
         pose_options(base)
-    except UserError as e:  # the messages quote the method string: show the user's own options
-        raise UserError(f"--dagger-servo: {str(e).replace(chr(39) + 'RUN', chr(39))}") from None
+    except UserError as e:
+        raise UserError(f"--dagger-servo: {e}") from None
     if safe is not None:
         from train.clearance import load
 
