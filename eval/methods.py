@@ -208,18 +208,25 @@ def check_pose_servo(options: str, resolution: int) -> None:
     try:
         base, safe, *_ = safety_of(options)  # a method string with no run: its messages quote the options alone
         pose_options(base)
+        if safe is not None:
+            load_clearance(safe, resolution, "the pose regressor reads")
     except UserError as e:
         raise UserError(f"--dagger-servo: {e}") from None
-    if safe is not None:
-        from train.clearance import load
 
-        if not Path(safe).is_dir():
-            raise UserError(f"--dagger-servo's @safe:{safe} does not exist; give a clearance run folder "
-                            "(`lvs pretrain --model clearance --out RUN`), e.g. @safe:models/clearance-128")
-        net = load(Path(safe))
-        if net.cfg.resolution != resolution:
-            raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the pose "
-                            f"regressor reads {resolution}x{resolution}; train a clearance run at that resolution")
+
+def load_clearance(safe: str, resolution: int, what: str = "the test dataset is"):
+    """The clearance net of ``@safe:RUN``: RUN must be a clearance run folder trained at ``resolution``
+    (``what`` says what has that resolution, for the message)."""
+    from train.clearance import load
+
+    if not Path(safe).is_dir():
+        raise UserError(f"@safe:{safe} does not exist; give a clearance run folder "
+                        "(`lvs pretrain --model clearance --out RUN`), e.g. @safe:models/clearance-128")
+    net = load(Path(safe))
+    if net.cfg.resolution != resolution:
+        raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but {what} "
+                        f"{resolution}x{resolution}; train a clearance run at that resolution")
+    return net
 
 
 def make_pose_ensemble(method: str, resolution: int):
@@ -290,13 +297,9 @@ def make_controller(method: str, resolution: int, seed: int = 0):
     base, safe, clear, widen, recall = safety_of(method)
     if safe is None:
         return _make_controller(method, resolution, seed)
-    from train.clearance import load
     from train.safe import SafeController
 
-    net = load(Path(safe))
-    if net.cfg.resolution != resolution:
-        raise UserError(f"@safe:{safe} was trained on {net.cfg.resolution}x{net.cfg.resolution} images but the test dataset is "
-                        f"{resolution}x{resolution}; train a clearance run at that resolution")
+    net = load_clearance(safe, resolution)
     inner = _make_controller(base, resolution, seed)
     name = (f"{inner.name}@safe:{Path(safe).name}" + (f"@clear{clear:g}" if "@clear" in method else "") + (f"@widen{widen}" if widen else "")
             + (f"@recall{recall}" if recall else ""))
