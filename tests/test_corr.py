@@ -199,6 +199,38 @@ def test_policy_and_ibvs_run_on_the_estimated_map(corr_run, tiny_datasets, tmp_p
     e.close()
 
 
+def test_grow_appends_layers_that_start_as_the_identity_and_then_train(corr_run, tiny_datasets, tiny_val, tmp_path):
+    from dataclasses import asdict
+
+    from train.corrtrain import load_init
+
+    train = tiny_datasets[0]
+    data = TrainData.load(train)
+    cur, goal, _ = batch(data, np.arange(3), None, "cpu")
+    base_cfg = CorrConfig.from_dict(json.loads((corr_run / "config.json").read_text())["model"])
+    base, grown = build(base_cfg), build(CorrConfig.from_dict({**asdict(base_cfg), "layers": base_cfg.layers + 2}))
+    load_init(base, corr_run)
+    load_init(grown, corr_run, grow=2)
+    with torch.no_grad():
+        a, b = base.eval()(cur, goal), grown.eval()(cur, goal)
+    for k in ("coarse", "flow", "valid_logit"):  # the grown net computes exactly what its --init does
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5)
+    out = tmp_path / "grown"
+    run(CorrTrainConfig(dataset=train, out=out, steps=4, batch_size=4, val=tiny_val, eval_every=2, checkpoint_every=2,
+                        val_pairs=8, init=corr_run, grow=2))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["model"]["layers"] == base_cfg.layers + 2 and cfg["identity"]["grow"] == 2
+    est = Estimator(out, data.resolution)  # the grown run reads like any estimator, and its new layers have learnt
+    assert est.estimate_batch(data.rgb[:2], data.goal_rgb[data.goal_of[:2]]).shape == (2, data.resolution, data.resolution, 3)
+    from safetensors.torch import load_file
+
+    w = load_file(str(out / "model.safetensors"))[f"layers.{base_cfg.layers + 1}.self_attn.out_proj.weight"]
+    assert float(w.abs().sum()) > 0
+    for args, msg in ((("--model", "corr", "--grow", 1), "give --init CORR_RUN"), (("--model", "lvs", "--grow", 1), "use it with --model corr")):
+        r = cli("pretrain", "--dataset", train, "--out", tmp_path / "g", "--steps", 2, *args)
+        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "g").exists()
+
+
 def test_bad_estimators_are_one_line_and_exit_2(corr_run, tiny_datasets, tmp_path):
     train, test = tiny_datasets
     pre = tmp_path / "pre"

@@ -67,6 +67,10 @@ class CorrTrainConfig:
     (the states a servo driven by an estimate visits, which the oracle's rollouts never reach)."""
     init: Path | None = None
     """An estimator run whose weights start this one (its model settings are used)."""
+    grow: int = 0
+    """Transformer layers appended to --init's: a larger estimator that starts as --init's exact
+    function (each new layer's output projections start at zero, so it begins as the identity) and
+    learns its extra context from there, instead of from scratch (needs --init; 0, none, by default)."""
     reverse: float = 0.0
     """Share of the training pairs read backwards: the goal view as the current one and the frame as
     the goal, with the exact map of that pair from the dataset's depth (train/reverse.py). The
@@ -99,6 +103,9 @@ class CorrTrainConfig:
 
             self.init = Path(self.init)
             self.model = CorrConfig.from_dict(read_config(self.init, "--init")["model"])
+        if self.grow < 0 or (self.grow and self.init is None):
+            raise UserError(f"--grow {self.grow} appends transformer layers to an --init estimator; give --init CORR_RUN and --grow >= 1")
+        self.model.layers += self.grow
         if self.val is not None:
             vmeta = dataset_meta(self.val)
             check_view_goals(self.val, vmeta, "--val", "the correspondence estimator")
@@ -111,7 +118,7 @@ class CorrTrainConfig:
     def identity(self) -> dict:
         d = {k: (str(v.resolve()) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
         d["extra"] = [str(p.resolve()) for p in self.extra]
-        for k in ("extra", "init", "match_weight", "reverse"):  # runs from before these options keep their identity
+        for k in ("extra", "init", "grow", "match_weight", "reverse"):  # runs from before these options keep their identity
             if not d[k]:
                 d.pop(k)
         if not d["model"]["dustbin"]:
@@ -124,6 +131,29 @@ class CorrTrainConfig:
 def lr_at(cfg: CorrTrainConfig, step: int) -> float:
     warm = min(1.0, (step + 1) / 100)
     return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(step, cfg.steps) / cfg.steps))
+
+
+def load_init(net, init: Path, grow: int = 0, device: str = "cpu") -> None:
+    """``net`` starts from the weights of the estimator run ``init``; with ``grow`` its last ``grow``
+    transformer layers are new, and their output projections are zeroed, so each is the identity
+    (a residual block adding zero) and ``net`` computes exactly what ``init`` does."""
+    import torch
+    from safetensors.torch import load_file
+
+    base = len(net.layers) - grow
+    try:
+        state = load_file(str(init / "model.safetensors"), device=device)
+        missing, unexpected = net.load_state_dict(state, strict=False)
+    except Exception as e:
+        raise UserError(f"--init {init}: model.safetensors is missing or corrupt ({type(e).__name__})") from None
+    new = {f"layers.{i}." for i in range(base, len(net.layers))}
+    if unexpected or any(not any(k.startswith(p) for p in new) for k in missing):
+        raise UserError(f"--init {init}: model.safetensors does not fit its config.json's estimator; retrain it")
+    with torch.no_grad():
+        for layer in list(net.layers)[base:]:
+            for out in (layer.self_attn.out_proj, layer.cross_attn.out_proj, layer.ff[-1]):
+                out.weight.zero_()
+                out.bias.zero_()
 
 
 # --------------------------------------------------------------------------- batches
@@ -250,12 +280,7 @@ def run(cfg: CorrTrainConfig) -> Path:
     net = build(cfg.model).to(cfg.device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     if cfg.init is not None:
-        from safetensors.torch import load_file
-
-        try:
-            net.load_state_dict(load_file(str(cfg.init / "model.safetensors"), device=cfg.device))
-        except Exception as e:
-            raise UserError(f"--init {cfg.init}: model.safetensors is missing or corrupt ({type(e).__name__})") from None
+        load_init(net, cfg.init, cfg.grow, cfg.device)
     checkpoints = Checkpoints(run_dir, "step")
     ck = checkpoints.latest() if resuming else None
     state = checkpoints.load(ck, opt, {"model": net}) if ck is not None else {"step": 0, "best": None}

@@ -46,6 +46,7 @@ def pretrain(
     match_weight: Annotated[float, typer.Option(help="--model corr: " + doc(C, "match_weight"))] = C.match_weight,
     reverse: Annotated[float, typer.Option(help="--model corr: " + doc(C, "reverse"))] = C.reverse,
     extra_dataset: Annotated[Optional[list[Path]], typer.Option(help="Repeatable. " + doc(P, "extra"))] = None,
+    grow: Annotated[int, typer.Option(help="--model corr: " + doc(C, "grow"))] = C.grow,
     init: Annotated[Optional[Path], typer.Option(help="--model corr: " + doc(C, "init") + " --tune-corr: " + doc(J, "init") + " --model pose: " + doc(PT, "init"))] = None,
     tune_corr: Annotated[bool, typer.Option("--tune-corr", help="Train the --init policy and its estimator together, end to end: the oracle's cross-entropy flows through the map into the estimator, beside the estimator's own loss (train/jointtrain.py). Writes a policy run whose corr/ is the tuned estimator.")] = False,
     corr_lr: Annotated[float, typer.Option(help="--tune-corr: " + doc(J, "corr_lr"))] = J.corr_lr,
@@ -67,6 +68,8 @@ def pretrain(
     pick = lambda given, default: default if given is None else given  # noqa: E731  (0 reaches the config's check)
     if model != "corr" and reverse != C.reverse:
         raise UserError(f"--reverse trains the correspondence estimator on pairs read backwards; use it with --model corr, not --model {model}")
+    if model != "corr" and grow != C.grow:
+        raise UserError(f"--grow appends transformer layers to a correspondence estimator; use it with --model corr --init CORR_RUN, not --model {model}")
     if model == "pose":
         if corr is None:
             raise UserError("--model pose reads a correspondence estimator's maps; give --corr CORR_RUN (an `lvs pretrain --model corr` run)")
@@ -143,7 +146,7 @@ def pretrain(
                                   lr=pick(lr, C.lr), val=val, device=device, seed=seed, augment=augment, eval_every=pick(eval_every, C.eval_every),
                                   checkpoint_every=pick(checkpoint_every, C.checkpoint_every), match_weight=match_weight, reverse=reverse,
                                   model=CM(dim=corr_dim, layers=corr_layers, dustbin=dustbin), extra=list(extra_dataset or []),
-                                  init=init))))
+                                  init=init, grow=grow))))
         return
     steps, batch_size, lr = pick(steps, P.steps), pick(batch_size, P.batch_size), pick(lr, P.lr)
     mcfg = M(name=model, smooth=smooth, use_valid_mask=valid_mask, coords=coords, memory=memory or None, head_hidden=head_hidden,
