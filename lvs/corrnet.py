@@ -25,6 +25,7 @@ need it; the training loop is ``train.corrtrain``.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import asdict, dataclass
@@ -72,8 +73,11 @@ class CorrConfig:
         return cls(**{"dustbin": False, **{k: v for k, v in d.items() if k in cls.__dataclass_fields__}})
 
 
+@functools.cache
 def _modules():
-    """The torch modules, defined on first use so that importing this file does not import torch."""
+    """The torch modules, defined on first use so that importing this file does not import torch;
+    once per process, so that every estimator is of one class and ``torch.compile`` (which guards on
+    the module's class) reuses its graphs instead of recompiling them for each estimator built."""
     import torch
     import torch.nn.functional as Fn
     from torch import nn

@@ -102,6 +102,12 @@ def compiled(fn, *example, what: str):
 
     from lvs.errors import UserError
 
+    import torch._dynamo
+
+    # TorchDynamo keeps 8 graphs per function by default, over every instance: a process with several
+    # estimators (lvs benchmark, an ensemble across estimators, lvs eval's methods) would otherwise
+    # fall back to eager, silently slow, from the fifth estimator on (two graphs each, below)
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     fast = torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
     try:  # a servo step calls it in one of two ways, each its own compiled graph (TorchDynamo guards on them)
         with torch.no_grad():

@@ -330,6 +330,11 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
     data = TrainData.load(tiny_datasets[0])
     eager, fast = Estimator(corr_run, data.resolution), Estimator(corr_run, data.resolution, compile=True)
     assert fast.compiled and not eager.compiled
+    from torch import _dynamo
+
+    # room for many compiled estimators in one process (TorchDynamo's default, 8 graphs per function
+    # over all instances, let the fifth estimator of an lvs benchmark run fall back to eager)
+    assert _dynamo.config.recompile_limit >= 64
     rgb, goal = data.rgb[:3], data.goal_rgb[data.goal_of[:3]]
     for flip in (False, True):
         a = np.stack([eager.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
@@ -358,8 +363,6 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
         np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
     # mirrored, with the flipped side and the check on the second core where there is one: no
     # network compiles again during a step (compiled() made both graphs a step calls)
-    from torch import _dynamo
-
     slow_ctrl.inner.mirror = fast_ctrl.inner.mirror = True
     with _dynamo.config.patch(error_on_recompile=True):
         for r, g in zip(rgb, goal):

@@ -207,7 +207,7 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
     inference ms per pair at batch 1 (both images through the backbone, and servoing, where the goal
     image's features are kept for the episode) and at batch 128; the lvs policy's and the pose
     regressor's (``train.pose``) ms at batch 1; estimator + policy, and estimator + pose regressor
-    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; ``compile_s`` the estimator's compile time), the guarded ones also with all of a step's work on one thread (``…_one_core``: the flipped side and the clearance check after the plain side instead of beside it on a second core); and the finetune collector's env steps/s (2 workers) with
+    (the whole ``PoseController.act``), and that with the clearance check's safety layer (``@safe``), also for an ensemble of 3 regressors and that with test-time mirror augmentation (``@mirror``), per servo step, and the same with the servo's networks compiled (``lvs eval --compile``; the chosen servo's also on an estimator grown to 3 and 4 layers; ``compile_s`` the estimator's compile time), the guarded ones also with all of a step's work on one thread (``…_one_core``: the flipped side and the clearance check after the plain side instead of beside it on a second core); and the finetune collector's env steps/s (2 workers) with
     the estimator in the env workers beside the GT map, measured in this one run. The batch-1
     figures run on one torch thread, as ``lvs eval`` does (``lvs.proc.use_servo_threads``); the
     servo step is also timed on the process's default threads, for comparison."""
@@ -317,6 +317,11 @@ def bench_corr(resolution: int = 128, seconds: float = 4.0, reps: int = 5) -> di
                      "pose_mirror_safe": SafeController(fmirror, safe.net, clear=2.0),
                      "pose_ensemble3_mirror_safe": SafeController(fens_mirror, safe.net, clear=2.0),
                      "pose_ensemble3_mirror_safe_recall30": SafeController(fens_mirror, safe.net, clear=2.0, recall=30)}  # + @recall30's grid
+            for layers in (3, 4):  # the chosen servo's networks on an estimator grown to 3 / 4 layers (`--grow`; the size sets the time, not the weights)
+                save_model(build(CorrConfig(resolution=resolution, layers=layers)), Path(tmp) / f"l{layers}", {"kind": "lvs-corr"})
+                grown = PoseController(ens.net, estimator=Estimator(Path(tmp) / f"l{layers}", resolution))
+                grown.mirror = True
+                steps[f"pose_ensemble3_mirror_safe_estimator{layers}layers"] = SafeController(grown, safe.net, clear=2.0)
         finally:
             os.environ.pop(COMPILE_ENV) if before is None else os.environ.update({COMPILE_ENV: before})
         out["infer_ms_per_pair_batch1_goal_cached_compiled"] = round(median_ms(lambda: fast.estimate(imgs[next(k) % 128], imgs[128]), 50), 2)
