@@ -118,7 +118,8 @@ POSE_OPTIONS = ("@kalphaK (the unicycle law's K_alpha, 1 by default), @kbetaK (i
                 "@reachR (with @commit / @keep: a placement come within R m of is spent, and the reading is followed again), "
                 "@searchN (with @reach: first turn at the sharpest for up to N steps to look for the goal; 8 are a full circle), "
                 "@fuse (with @commit / @keep: always steer to the weighted mean of the placements, not to the reading), "
-                "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right)")
+                "@mirror (test-time mirror augmentation: each reading averaged with that of the pair flipped left-right), "
+                "@corr:CORR_RUN (every regressor reads this estimator's maps instead of the one it was trained on)")
 
 
 #: the pose servo's numeric options: what a bad value breaks, and an example
@@ -131,12 +132,19 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
 def pose_options(method: str) -> dict:
     """Check and read ``make_pose``'s options (everything after the first ``@``) without loading a run,
     so a bad ``--dagger-servo`` stops before any training. Returns the law's keywords (``kw``),
-    ``mirror``, ``fuse``, ``odo`` (sigma or None) and ``num`` (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``)."""
+    ``mirror``, ``fuse``, ``odo`` (sigma or None), ``corr`` (``@corr:CORR_RUN``'s folder or None) and ``num``
+    (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``)."""
     _, *opts = method.split("@")
     kw: dict = {}
-    odo = None
+    odo = corr = None
     mirror, fuse, num = False, False, {}
     for o in opts:
+        if o.startswith("corr:"):
+            corr = o[len("corr:"):]
+            if not corr or not Path(corr).is_dir():
+                raise UserError(f"@corr:{corr} in {method!r} does not exist; give an estimator run folder "
+                                "(`lvs pretrain --model corr --out RUN`), e.g. @corr:models/corr-128-ft5")
+            continue
         if o == "mirror":
             mirror = True
             continue
@@ -171,22 +179,22 @@ def pose_options(method: str) -> dict:
                         "(not @odo), e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
-    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "num": num}
+    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "corr": corr, "num": num}
 
 
 def make_pose(method: str, resolution: int):
-    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]] [@fuse]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
-    its ``rounds/rK``) on its estimator's maps, steered by the unicycle law (``train.poseservo``)."""
+    """``RUN[@kalphaK][@kbetaK][@turnDEG][@mirror][@corr:CORR_RUN][@odo[SIGMA] | @commitR | @keepV [@reachR [@searchN]] [@fuse]]``: the pose regressor of an ``lvs pretrain --model pose`` run (or of
+    its ``rounds/rK``) on its estimator's maps (or ``CORR_RUN``'s), steered by the unicycle law (``train.poseservo``)."""
     from train.poseservo import PoseController
 
     path, *opts = method.split("@")
     po = pose_options(method)
     num = po["num"]
-    ctrl = PoseController.from_run([Path(r) for r in path.split("+")], **po["kw"])
+    ctrl = PoseController.from_run([Path(r) for r in path.split("+")], corr=po["corr"], **po["kw"])
     if ctrl.resolution != resolution:
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
-    ctrl.name = ctrl.name + "".join(f"@{o}" for o in opts)
+    ctrl.name = ctrl.name + "".join(f"@corr:{Path(o[5:]).name}" if o.startswith("corr:") else f"@{o}" for o in opts)
     ctrl.mirror = po["mirror"]
     if "kalpha" in num:
         ctrl.k_alpha = num["kalpha"]

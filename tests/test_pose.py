@@ -324,3 +324,35 @@ def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
     assert ctrl.filter.updates == 0
     with pytest.raises(UserError, match="sigma must be positive"):
         make_controller(f"{pose_run}@odo0", 128)
+
+
+def test_corr_option_points_every_regressor_at_another_estimator(pose_run, tmp_path):
+    """``RUN@corr:CORR_RUN`` reads CORR_RUN's maps: the same reading as a copy of RUN whose config
+    names CORR_RUN, one estimate shared by an ensemble's members, and a clear error for a folder
+    that is missing or not an estimator."""
+    import shutil
+
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+
+    a, c = pose_run / "rounds" / "r0", tmp_path / "c"
+    shutil.copytree(a, c)
+    cfg = json.loads((c / "config.json").read_text())
+    cfg["model"]["corr"] = "models/corr-128-ft2"
+    (c / "config.json").write_text(json.dumps(cfg))
+    over = make_controller(f"{a}@corr:models/corr-128-ft2@mirror", 128)
+    assert over.estimator.run == Path("models/corr-128-ft2") and over.name == "pose-r0@corr:corr-128-ft2@mirror"
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=3)
+    finally:
+        env.close()
+    copy = make_controller(f"{c}@mirror", 128)
+    assert over.act(obs, {}) == copy.act(obs, {}) and over.last_pose == pytest.approx(copy.last_pose, abs=1e-6)
+    assert make_controller(str(a), 128).estimator.run == Path(CORR)  # without the option: the estimator it was trained on
+    both = make_controller(f"{a}+{c}@corr:models/corr-128-ft2", 128)
+    assert len(both.readers) == 1 and both.estimator.run == Path("models/corr-128-ft2")
+    for method, msg in ((f"{a}@corr:{tmp_path / 'none'}", "does not exist"), (f"{a}@corr:", "does not exist"),
+                        (f"{a}@corr:{pose_run}", "not a correspondence estimator")):
+        with pytest.raises(UserError, match=msg):
+            make_controller(method, 128)

@@ -65,9 +65,11 @@ class PoseController:
         self._cmap = None
 
     @classmethod
-    def from_run(cls, run: Path | list, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu") -> "PoseController":
+    def from_run(cls, run: Path | list, k_beta: float = K_BETA, max_turn: float = MAX_TURN, device: str = "cpu",
+                 corr: Path | None = None) -> "PoseController":
         """The regressor of a run folder with its estimator: ``corr`` as recorded, relative to the
-        working directory or else to the run folder (a shipped ``models/`` pair). A list of run
+        working directory or else to the run folder (a shipped ``models/`` pair); with ``corr``
+        given (``RUN@corr:CORR_RUN``), every member reads that estimator instead. A list of run
         folders is an ensemble (:func:`ensemble`). Members that read the same estimator's maps (the
         same weights) in the same way are one network on one estimate; members on other estimators
         (or inputs) form further groups, each on its own estimate, and every member's output counts
@@ -79,15 +81,15 @@ class PoseController:
         groups: dict = {}  # (estimator weights, inputs) -> (estimator path, first run, nets), in the order first met
         for r in runs:
             net = load_pose(r, device)
-            corr = estimator_of(r, net)
+            corr_r = estimator_of(r, net) if corr is None else Path(corr)
             first = next(iter(groups.values()), (None, r, [net]))
             if net.cfg.resolution != first[2][0].cfg.resolution:
                 raise UserError(f"the pose ensemble's members must read images of one resolution: {r} reads {net.cfg.resolution}px, "
                                 f"{first[1]} {first[2][0].cfg.resolution}px; join runs trained at the same resolution")
-            groups.setdefault((estimator_key(corr), net.cfg.inputs), (corr, r, []))[2].append(net)
+            groups.setdefault((estimator_key(corr_r), net.cfg.inputs), (corr_r, r, []))[2].append(net)
         readers = []
-        for corr, r, nets in groups.values():
-            est = Estimator(corr, nets[0].cfg.resolution, device, what=f"the estimator of pose run {r}")
+        for e, r, nets in groups.values():
+            est = Estimator(e, nets[0].cfg.resolution, device, what=f"the estimator of pose run {r}" if corr is None else "@corr:")
             readers.append((nets[0] if len(nets) == 1 else ensemble(nets), est, float(len(nets))))
         names = [r.name if r.parent.name != "rounds" else f"{r.parent.parent.name}-{r.name}" for r in runs]
         (net, est, w), others = readers[0], tuple(readers[1:])
