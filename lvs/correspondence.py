@@ -201,11 +201,12 @@ def finish_errors(acc: list[dict]) -> dict:
     """The summary of :func:`estimate_errors` sums: end-point error (px) on the pixels valid in both
     maps (mean and median), the share of those within 1 / 3 / 5 px, validity IoU, coverage (the share
     of GT-valid pixels the estimate marks valid), precision (the share of estimate-valid pixels that
-    are GT-valid) and the 16 x 16 pooled end-point error over the cells with any GT-valid pixel."""
+    are GT-valid) and the 16 x 16 pooled end-point error over the cells with any GT-valid pixel. The
+    median is None where no pixel is valid in both (strict JSON has no NaN)."""
     s = {k: sum(a[k] for a in acc) for k in acc[0] if k != "epe_list"}
     errs = np.concatenate([a["epe_list"] for a in acc]) if acc else np.zeros(0)
     both = max(s["both"], 1)
-    return {"pairs": s["pairs"], "epe_px": s["epe_sum"] / both, "epe_median_px": float(np.median(errs)) if len(errs) else float("nan"),
+    return {"pairs": s["pairs"], "epe_px": s["epe_sum"] / both, "epe_median_px": float(np.median(errs)) if len(errs) else None,
             "within_1px": s["within1"] / both, "within_3px": s["within3"] / both, "within_5px": s["within5"] / both,
             "valid_iou": s["inter"] / max(s["union"], 1), "coverage": s["inter"] / max(s["gt_valid"], 1),
             "precision": s["inter"] / max(s["pred_valid"], 1), "pooled16_epe_px": s["pooled_sum"] / max(s["cells"], 1)}

@@ -36,7 +36,8 @@ def test_errors_of_the_gt_map_against_itself_and_of_an_empty_map(tiny_datasets):
     same = finish_errors([estimate_errors(gt, gt)])
     assert same["epe_px"] == 0 and same["valid_iou"] == 1 and same["pooled16_epe_px"] == 0 and same["within_1px"] == 1
     empty = finish_errors([estimate_errors(np.zeros_like(gt), gt)])
-    assert empty["coverage"] == 0 and empty["valid_iou"] == 0
+    assert empty["coverage"] == 0 and empty["valid_iou"] == 0 and empty["epe_median_px"] is None
+    json.dumps(empty, allow_nan=False)  # strict JSON: no NaN where no pixel is valid in both maps
     # the pooled error of an empty map is the mean pooled GT offset: what a policy would miss
     pg = pooled(gt)
     cells = pg[..., 2] > 0
