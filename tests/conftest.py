@@ -32,3 +32,15 @@ def tiny_val(tmp_path_factory):
 
     return run(DatagenConfig(out=tmp_path_factory.mktemp("tinyval") / "val", split="val", episodes=3, seed=1,
                              resolution=64, shard_size=3))
+
+
+@pytest.fixture(scope="session")
+def corr_run(tiny_datasets, tiny_val, tmp_path_factory):
+    """A tiny correspondence estimator run (6 real training steps on ``tiny_datasets``' train set)."""
+    from train.corrtrain import CorrTrainConfig, run
+
+    train, _ = tiny_datasets
+    out = tmp_path_factory.mktemp("corr") / "corr"
+    run(CorrTrainConfig(dataset=train, out=out, steps=6, batch_size=4, val=tiny_val, eval_every=3, checkpoint_every=3,
+                        val_pairs=8))
+    return out
