@@ -132,19 +132,21 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
 def pose_options(method: str) -> dict:
     """Check and read ``make_pose``'s options (everything after the first ``@``) without loading a run,
     so a bad ``--dagger-servo`` stops before any training. Returns the law's keywords (``kw``),
-    ``mirror``, ``fuse``, ``odo`` (sigma or None), ``corr`` (``@corr:CORR_RUN``'s folder or None) and ``num``
-    (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``)."""
+    ``mirror``, ``fuse``, ``odo`` (sigma or None), ``corr`` (``@corr:CORR_RUN``'s folder or None), ``num``
+    (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``) and ``name`` (the options as the method's name shows them)."""
     _, *opts = method.split("@")
     kw: dict = {}
     odo = corr = None
-    mirror, fuse, num = False, False, {}
+    mirror, fuse, num, names = False, False, {}, []  # names: the options as the method's name shows them
     for o in opts:
         if o.startswith("corr:"):
             corr = o[len("corr:"):]
             if not corr or not Path(corr).is_dir():
-                raise UserError(f"@corr:{corr} in {method!r} does not exist; give an estimator run folder "
+                raise UserError(f"@corr:{corr} in {method!r} needs an existing estimator run folder "
                                 "(`lvs pretrain --model corr --out RUN`), e.g. @corr:models/corr-128-ft5")
+            names.append(f"corr:{Path(corr).resolve().name}")
             continue
+        names.append(o)
         if o == "mirror":
             mirror = True
             continue
@@ -179,7 +181,7 @@ def pose_options(method: str) -> dict:
                         "(not @odo), e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
-    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "corr": corr, "num": num}
+    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "corr": corr, "num": num, "name": "".join(f"@{o}" for o in names)}
 
 
 def make_pose(method: str, resolution: int):
@@ -187,14 +189,14 @@ def make_pose(method: str, resolution: int):
     its ``rounds/rK``) on its estimator's maps (or ``CORR_RUN``'s), steered by the unicycle law (``train.poseservo``)."""
     from train.poseservo import PoseController
 
-    path, *opts = method.split("@")
+    path = method.split("@")[0]
     po = pose_options(method)
     num = po["num"]
     ctrl = PoseController.from_run([Path(r) for r in path.split("+")], corr=po["corr"], **po["kw"])
     if ctrl.resolution != resolution:
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
-    ctrl.name = ctrl.name + "".join(f"@corr:{Path(o[5:]).name}" if o.startswith("corr:") else f"@{o}" for o in opts)
+    ctrl.name = ctrl.name + po["name"]
     ctrl.mirror = po["mirror"]
     if "kalpha" in num:
         ctrl.k_alpha = num["kalpha"]
@@ -215,7 +217,9 @@ def check_pose_servo(options: str, resolution: int) -> None:
     training: the pose options and, with ``@safe:RUN``, that RUN is a clearance run of this resolution."""
     try:
         base, safe, *_ = safety_of(options)  # a method string with no run: its messages quote the options alone
-        pose_options(base)
+        if pose_options(base)["corr"] is not None:
+            raise UserError("@corr: would drive the rollouts on another estimator's maps than the regressor trains on; "
+                            "drop it and give that estimator as --corr")
         if safe is not None:
             load_clearance(safe, resolution, "the pose regressor reads")
     except UserError as e:

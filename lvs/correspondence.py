@@ -203,8 +203,10 @@ def finish_errors(acc: list[dict]) -> dict:
     of GT-valid pixels the estimate marks valid), precision (the share of estimate-valid pixels that
     are GT-valid) and the 16 x 16 pooled end-point error over the cells with any GT-valid pixel. The
     median is None where no pixel is valid in both (strict JSON has no NaN)."""
+    if not acc:
+        raise ValueError("finish_errors needs the sums of at least one batch")
     s = {k: sum(a[k] for a in acc) for k in acc[0] if k != "epe_list"}
-    errs = np.concatenate([a["epe_list"] for a in acc]) if acc else np.zeros(0)
+    errs = np.concatenate([a["epe_list"] for a in acc])
     both = max(s["both"], 1)
     return {"pairs": s["pairs"], "epe_px": s["epe_sum"] / both, "epe_median_px": float(np.median(errs)) if len(errs) else None,
             "within_1px": s["within1"] / both, "within_3px": s["within3"] / both, "within_5px": s["within5"] / both,

@@ -128,7 +128,10 @@ def test_reverse_maps_invert_the_dataset_maps_and_train_backwards(tiny_datasets,
     assert json.loads((out / "config.json").read_text())["identity"]["reverse"] == 0.5
 
 
-def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val):
+def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val, tmp_path):
+    import shutil
+
+    corr_run = shutil.copytree(corr_run, tmp_path / "corr")  # resumed below: a copy, so the session's fixture stays as trained
     cfg = json.loads((corr_run / "config.json").read_text())
     assert cfg["kind"] == "lvs-corr" and cfg["model"]["resolution"] == 64 and cfg["val_split"] == "val"
     assert (corr_run / "best" / "model.safetensors").exists() and (corr_run / "model.safetensors").exists()
@@ -207,6 +210,10 @@ def test_grow_appends_layers_that_start_as_the_identity_and_then_train(corr_run,
         a, b = base.eval()(cur, goal), grown.eval()(cur, goal)
     for k in ("coarse", "flow", "valid_logit"):  # the grown net computes exactly what its --init does
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-5)
+    from lvs.errors import UserError
+
+    with pytest.raises(UserError, match="does not fit its config.json"):  # weights of another width: not "corrupt"
+        load_init(build(CorrConfig.from_dict({**asdict(base_cfg), "dim": 2 * base_cfg.dim})), corr_run)
     out = tmp_path / "grown"
     run(CorrTrainConfig(dataset=train, out=out, steps=4, batch_size=4, val=tiny_val, eval_every=2, checkpoint_every=2,
                         val_pairs=8, init=corr_run, grow=2))

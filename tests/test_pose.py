@@ -352,7 +352,11 @@ def test_corr_option_points_every_regressor_at_another_estimator(pose_run, tmp_p
     assert make_controller(str(a), 128).estimator.run == Path(CORR)  # without the option: the estimator it was trained on
     both = make_controller(f"{a}+{c}@corr:models/corr-128-ft2", 128)
     assert len(both.readers) == 1 and both.estimator.run == Path("models/corr-128-ft2")
-    for method, msg in ((f"{a}@corr:{tmp_path / 'none'}", "does not exist"), (f"{a}@corr:", "does not exist"),
+    for method, msg in ((f"{a}@corr:{tmp_path / 'none'}", "needs an existing estimator"), (f"{a}@corr:", "needs an existing estimator"),
                         (f"{a}@corr:{pose_run}", "not a correspondence estimator")):
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
+    from eval.methods import check_pose_servo
+
+    with pytest.raises(UserError, match="give that estimator as --corr"):  # DAgger rolls out on the maps it trains on
+        check_pose_servo("@mirror@corr:models/corr-128-ft2", 128)

@@ -143,9 +143,12 @@ def load_init(net, init: Path, grow: int = 0, device: str = "cpu") -> None:
     base = len(net.layers) - grow
     try:
         state = load_file(str(init / "model.safetensors"), device=device)
-        missing, unexpected = net.load_state_dict(state, strict=False)
     except Exception as e:
         raise UserError(f"--init {init}: model.safetensors is missing or corrupt ({type(e).__name__})") from None
+    try:
+        missing, unexpected = net.load_state_dict(state, strict=False)
+    except RuntimeError:  # a tensor of another shape
+        missing, unexpected = [], ["a tensor of another shape"]
     new = {f"layers.{i}." for i in range(base, len(net.layers))}
     if unexpected or any(not any(k.startswith(p) for p in new) for k in missing):
         raise UserError(f"--init {init}: model.safetensors does not fit its config.json's estimator; retrain it")
