@@ -12,7 +12,7 @@ def demo(
     out: Annotated[Path, typer.Option(help="Folder for everything the demo writes.")] = Path("out/demo"),
     demo_finetune_steps: Annotated[int, typer.Option("--finetune-steps", help="DQN updates of the demo's finetune (700 keeps a cold demo near 15 min on a 2-core AVX2 CPU).")] = 700,
 ) -> None:
-    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies, IBVS, PBVS and the shipped pose regressors models/pose-128-ft4-s0/s1/s2 driven by the map of models/corr-128-ft4), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
+    """Run the pipeline at a small scale: scene previews, train / val / test datasets, a pretrained lvs policy, its DQN finetune (best/ chosen on val), the servo from RGB alone (the shipped correspondence estimator models/corr-128 against DIS and SIFT, and the policies, IBVS, PBVS and the shipped pose regressors models/pose-128-ft4-s0/s1/s2 driven by the map of models/corr-128-ft4, and as the chosen servo by that of models/corr-128-ft5), an evaluation against the oracle and IBVS on the held-out test episodes (with videos), and object-crop goals. Rerunning reuses the datasets and resumes the runs."""
     from lvs.preview import preview as run_preview
     from lvs.scenes import FAMILIES, scene_id
 
@@ -59,7 +59,7 @@ def demo(
     typer.echo(markdown(cres), nl=False)
     typer.echo("[demo] eval on the held-out test episodes (the @corr, pbvs-corr and pose-128-ft4 rows see RGB only: the estimator's map, no depth; "
                "pbvs-corr steers by the planar essential matrix of the estimated matches, pose-128-ft4-s0 by a pose regressor trained on them; "
-               "the last row, the val choice for the images-only servo, averages 3 such regressors, reads each pair also mirrored (@mirror), "
+               "the last row, the val choice for the images-only servo, averages 3 such regressors on the grown estimator corr-128-ft5's map, reads each pair also mirrored (@mirror), "
                "steers by its odometry toward where it last placed the goal when the goal leaves the view (and, once there without finding it, turns one circle looking for it before following its reading again), "
                "and lets a learned clearance check veto actions that would drive into a wall)")
     res = run_eval(EvalConfig(dataset=sets["test"], out=out / "eval",
@@ -68,10 +68,10 @@ def demo(
                                        f"pbvs-corr:{corr}-ft2@kbeta-0.1@thr0.5",  # depth-free PBVS on the estimate; estimator, K_beta and threshold chosen on val (README)
                                        str(corr.parent / "pose-128-ft4-s0"),  # a learned pose regressor on corr-128-ft4's map (lvs pretrain --model pose, seed 0; README)
                                        # its 3 seeds as one ensemble on mirrored pairs that steers by its odometry where the goal has left
-                                       # the view and looks around a spent placement, guarded by the learned clearance check (the val
-                                       # choices of sessions 33-40; README "Where it stands")
+                                       # the view and looks around a spent placement, guarded by the learned clearance check, reading
+                                       # the grown estimator corr-128-ft5 (the val choices of sessions 33-46; README "Where it stands")
                                        "+".join(str(corr.parent / f"pose-128-ft4-s{k}") for k in range(3))
-                                       + f"@mirror@keep0.2@reach0.2@search8@safe:{corr.parent / 'clearance-128'}@clear0.4"],
+                                       + f"@corr:{corr.parent / 'corr-128-ft5'}@mirror@keep0.2@reach0.2@search8@safe:{corr.parent / 'clearance-128'}@clear0.4"],
                               overwrite=True, video=2))
     typer.echo(markdown_table(res), nl=False)
     typer.echo(f"[demo] figures: {out / 'eval' / 'success.png'}, {out / 'eval' / 'trajectories.png'}; videos: {out / 'eval' / 'videos'}")
