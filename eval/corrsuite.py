@@ -118,7 +118,8 @@ def run(cfg) -> dict:
 
 
 def _epe(r: dict) -> str:
-    """Mean / median end-point error, or a dash where the method marked no pixel that GT marks valid."""
+    """Mean / median end-point error, or a dash where the method marked no pixel that GT marks valid
+    (a null median; NaN in results written before session 46)."""
     return "—" if r["epe_median_px"] is None or r["epe_median_px"] != r["epe_median_px"] else f"{r['epe_px']:.2f} / {r['epe_median_px']:.2f}"
 
 

@@ -145,13 +145,14 @@ def load_init(net, init: Path, grow: int = 0, device: str = "cpu") -> None:
         state = load_file(str(init / "model.safetensors"), device=device)
     except Exception as e:
         raise UserError(f"--init {init}: model.safetensors is missing or corrupt ({type(e).__name__})") from None
+    misfit = UserError(f"--init {init}: model.safetensors does not fit its config.json's estimator; retrain it")
     try:
         missing, unexpected = net.load_state_dict(state, strict=False)
     except RuntimeError:  # a tensor of another shape
-        missing, unexpected = [], ["a tensor of another shape"]
+        raise misfit from None
     new = {f"layers.{i}." for i in range(base, len(net.layers))}
     if unexpected or any(not any(k.startswith(p) for p in new) for k in missing):
-        raise UserError(f"--init {init}: model.safetensors does not fit its config.json's estimator; retrain it")
+        raise misfit
     with torch.no_grad():
         for layer in list(net.layers)[base:]:
             for out in (layer.self_attn.out_proj, layer.cross_attn.out_proj, layer.ff[-1]):
