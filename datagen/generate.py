@@ -249,7 +249,7 @@ def write_shard(cfg: DatagenConfig, k: int, report=None) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     env = _worker_env(cfg)
     oracle = Oracle()
-    driver = _worker_driver(cfg)
+    driver = None if cfg.driver is None else cfg.make_driver()
     ds = LeRobotDataset.create(
         repo_id=f"lvs/{cfg.split}-{shard_name(k)}",
         fps=F.FPS,
@@ -301,18 +301,7 @@ def _worker_env(cfg: DatagenConfig):
 _DRIVERS: dict = {}
 
 
-def _worker_driver(cfg: DatagenConfig):
-    return None if cfg.driver is None else cfg.make_driver()
-
-
 # --------------------------------------------------------------------------- run
-
-
-def _progress(cfg: DatagenConfig, done_eps: int):
-    from tqdm import tqdm
-
-    return tqdm(total=cfg.episodes, initial=done_eps, desc=f"datagen {cfg.split}", unit="ep", file=sys.stderr,
-                dynamic_ncols=True, disable=False)
 
 
 def run(cfg: DatagenConfig) -> Path:
@@ -324,6 +313,8 @@ def run(cfg: DatagenConfig) -> Path:
 
 
 def _run(cfg: DatagenConfig) -> Path:
+    from tqdm import tqdm
+
     from datagen.parallel import run_shards
 
     mode = check_out(cfg)
@@ -331,7 +322,8 @@ def _run(cfg: DatagenConfig) -> Path:
     try:
         pending = [k for k in range(cfg.n_shards) if not (cfg.work / shard_name(k)).exists()]
         done_eps = cfg.episodes - sum(len(cfg.shard_range(k)) for k in pending)
-        bar = _progress(cfg, done_eps)
+        bar = tqdm(total=cfg.episodes, initial=done_eps, desc=f"datagen {cfg.split}", unit="ep", file=sys.stderr,
+                   dynamic_ncols=True, disable=False)
         stats = {"frames": 0, "rej": Counter(), "seen": set(), "t0": time.perf_counter()}
 
         def report(episode, n_frames, rej):

@@ -132,8 +132,9 @@ _POSE_NUMBER_RULES = {"commit": ("@commit's distance must be positive", "@commit
 def pose_options(method: str) -> dict:
     """Check and read ``make_pose``'s options (everything after the first ``@``) without loading a run,
     so a bad ``--dagger-servo`` stops before any training. Returns the law's keywords (``kw``),
-    ``mirror``, ``fuse``, ``odo`` (sigma or None), ``corr`` (``@corr:CORR_RUN``'s folder or None), ``num``
-    (``commit``, ``keep``, ``reach``, ``kalpha``, ``search``) and ``name`` (the options as the method's name shows them)."""
+    ``mirror``, ``odo`` (sigma or None), ``memory`` (``GoalMemory``'s keywords for ``@commit`` / ``@keep``
+    and their ``@reach``, ``@search``, ``@fuse``, or None), ``corr`` (``@corr:CORR_RUN``'s folder or None),
+    ``kalpha`` (or None) and ``name`` (the options as the method's name shows them)."""
     _, *opts = method.split("@")
     kw: dict = {}
     odo = corr = None
@@ -181,7 +182,10 @@ def pose_options(method: str) -> dict:
                         "(not @odo), e.g. @keep0.2@fuse")
     if "search" in num and reach is None:
         raise UserError(f"@search in {method!r} looks around a reached placement before it is spent; add @reachR, e.g. @reach0.2@search8")
-    return {"kw": kw, "mirror": mirror, "fuse": fuse, "odo": odo, "corr": corr, "num": num, "name": "".join(f"@{o}" for o in names)}
+    memory = None if (commit, keep) == (None, None) else {  # GoalMemory's arguments
+        "commit": commit, "keep": keep, "reach": reach, "search": None if "search" not in num else int(num["search"]), "fuse": fuse}
+    return {"kw": kw, "mirror": mirror, "odo": odo, "memory": memory, "corr": corr, "kalpha": num.get("kalpha"),
+            "name": "".join(f"@{o}" for o in names)}
 
 
 def make_pose(method: str, resolution: int):
@@ -191,24 +195,22 @@ def make_pose(method: str, resolution: int):
 
     path = method.split("@")[0]
     po = pose_options(method)
-    num = po["num"]
     ctrl = PoseController.from_run([Path(r) for r in path.split("+")], corr=po["corr"], **po["kw"])
     if ctrl.resolution != resolution:
         raise UserError(f"{path} reads {ctrl.resolution}x{ctrl.resolution} images but the test dataset is "
                         f"{resolution}x{resolution}; evaluate on a dataset of its resolution")
     ctrl.name = ctrl.name + po["name"]
     ctrl.mirror = po["mirror"]
-    if "kalpha" in num:
-        ctrl.k_alpha = num["kalpha"]
+    if po["kalpha"] is not None:
+        ctrl.k_alpha = po["kalpha"]
     if po["odo"] is not None:
         from eval.goalfilter import GoalFilter
 
         ctrl.filter = GoalFilter(po["odo"])
-    commit, keep, reach = num.get("commit"), num.get("keep"), num.get("reach")
-    if (commit, keep) != (None, None):
+    if po["memory"] is not None:
         from eval.goalfilter import GoalMemory
 
-        ctrl.filter = GoalMemory(commit, keep=keep, reach=reach, search=None if "search" not in num else int(num["search"]), fuse=po["fuse"])
+        ctrl.filter = GoalMemory(**po["memory"])
     return ctrl
 
 

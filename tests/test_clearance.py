@@ -3,19 +3,14 @@
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from lvs.errors import UserError
+from lvscli import lvs, one_line_exit2
 
 SMALL = ("--model", "clearance", "--clear-frames", 40, "--clear-val-frames", 12, "--steps", 6, "--eval-every", 3, "--batch-size", 8)
-
-
-def cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +19,7 @@ def clearance_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("clear")
     env = {**os.environ, "LVS_CACHE": str(root / "cache")}
-    r = cli("pretrain", "--out", root / "run", *SMALL, env=env)
+    r = lvs("pretrain", "--out", root / "run", *SMALL, env=env)
     assert r.returncode == 0, r.stderr
     return root / "run", env
 
@@ -97,7 +92,7 @@ def test_a_run_chooses_on_val_and_resumes_exactly(clearance_run):
     assert [r["step"] for r in rows if "val_mae_m" in r] == [3, 6]
     last = load_file(str(run / "checkpoints" / "step-0000006" / "model.safetensors"))
     shutil.rmtree(run / "checkpoints" / "step-0000006")  # killed after step 3's checkpoint
-    r = cli("pretrain", "--out", run, *SMALL, env=env)
+    r = lvs("pretrain", "--out", run, *SMALL, env=env)
     assert r.returncode == 0, r.stderr
     again = load_file(str(run / "checkpoints" / "step-0000006" / "model.safetensors"))
     assert all(np.array_equal(last[k].numpy(), again[k].numpy()) for k in last)
@@ -243,7 +238,7 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
 
     clr, _ = clearance_run
     val = run(DatagenConfig(out=tmp_path / "val", split="val", episodes=2, seed=1, resolution=128, shard_size=2))
-    r = cli("eval", "--dataset", val, "--out", tmp_path / "ev", "--method", f"oracle@safe:{clr}@clear0.1", "--method", "models/pose-128"
+    r = lvs("eval", "--dataset", val, "--out", tmp_path / "ev", "--method", f"oracle@safe:{clr}@clear0.1", "--method", "models/pose-128"
             f"@safe:{clr}")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
@@ -262,8 +257,8 @@ def test_safe_servos_in_lvs_eval_and_bad_input_is_one_line(clearance_run, tmp_pa
             continue
         with pytest.raises(UserError, match=msg):
             make_controller(method, 128)
-    r = cli("pretrain", "--model", "clearance", "--dataset", val, "--out", tmp_path / "bad")
-    assert r.returncode == 2 and "drop --dataset" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = lvs("pretrain", "--model", "clearance", "--dataset", val, "--out", tmp_path / "bad")
+    one_line_exit2(r, "drop --dataset")
     assert not (tmp_path / "bad").exists()
 
 

@@ -2,8 +2,6 @@
 that use it (policy @corr:, IBVS corr:, the env's learned: map) and their bad input."""
 
 import json
-import subprocess
-import sys
 
 import gymnasium as gym
 import numpy as np
@@ -15,10 +13,7 @@ from lvs.estimator import Estimator
 from lvs.correspondence import estimate_errors, finish_errors, pooled
 from train.corrtrain import CorrTrainConfig, batch, loss_terms, run
 from train.data import TrainData
-
-
-def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+from lvscli import lvs, one_line_exit2
 
 
 def test_errors_of_the_gt_map_against_itself_and_of_an_empty_map(tiny_datasets):
@@ -146,7 +141,7 @@ def test_run_folder_resume_and_best(corr_run, tiny_datasets, tiny_val, tmp_path)
 
 def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_datasets, tiny_val, tmp_path):
     _, test = tiny_datasets
-    r = cli("eval", "--suite", "corr", "--dataset", test, "--out", tmp_path / "ev", "--method", f"corr:{corr_run}")
+    r = lvs("eval", "--suite", "corr", "--dataset", test, "--out", tmp_path / "ev", "--method", f"corr:{corr_run}")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert list(res["methods"]) == ["dis", "sift", f"corr:{corr_run}"] and res["suite"] == "corr"
@@ -161,7 +156,7 @@ def test_corr_suite_scores_the_estimator_beside_dis_and_sift(corr_run, tiny_data
         assert min(epe) - 1e-9 <= m["epe_px"] <= max(epe) + 1e-9
     assert "By scene family" in (tmp_path / "ev" / "results.md").read_text()
     assert (tmp_path / "ev" / "corr_examples.png").exists()
-    r = cli("report", "page", tmp_path / "ev", corr_run, "--out", tmp_path / "report")  # the results page shows the table
+    r = lvs("report", "page", tmp_path / "ev", corr_run, "--out", tmp_path / "report")  # the results page shows the table
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "report" / "README.md").read_text()
     assert "Correspondence from RGB alone" in page and "16x16 pooled EPE px" in page and "corr_examples.png" in page
@@ -226,35 +221,36 @@ def test_grow_appends_layers_that_start_as_the_identity_and_then_train(corr_run,
     w = load_file(str(out / "model.safetensors"))[f"layers.{base_cfg.layers + 1}.self_attn.out_proj.weight"]
     assert float(w.abs().sum()) > 0
     for args, msg in ((("--model", "corr", "--grow", 1), "give --init CORR_RUN"), (("--model", "lvs", "--grow", 1), "use it with --model corr")):
-        r = cli("pretrain", "--dataset", train, "--out", tmp_path / "g", "--steps", 2, *args)
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "g").exists()
+        r = lvs("pretrain", "--dataset", train, "--out", tmp_path / "g", "--steps", 2, *args)
+        one_line_exit2(r, msg)
+        assert not (tmp_path / "g").exists()
 
 
 def test_bad_estimators_are_one_line_and_exit_2(corr_run, tiny_datasets, tmp_path):
     train, test = tiny_datasets
     pre = tmp_path / "pre"
-    assert cli("pretrain", "--dataset", train, "--model", "lvs", "--out", pre, "--steps", 2).returncode == 0
+    assert lvs("pretrain", "--dataset", train, "--model", "lvs", "--out", pre, "--steps", 2).returncode == 0
     for method in (f"{pre}@corr:{pre}", f"ibvs-corr:{pre}-gtdepth"):  # a policy run is not an estimator
-        r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", method, "--episodes", 1)
-        assert r.returncode == 2 and "not a correspondence estimator" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+        r = lvs("eval", "--dataset", test, "--out", tmp_path / "e", "--method", method, "--episodes", 1)
+        one_line_exit2(r, "not a correspondence estimator")
     cfg = json.loads((corr_run / "config.json").read_text())
     other = tmp_path / "corr128"
     other.mkdir()
     cfg["model"]["resolution"] = 128
     (other / "config.json").write_text(json.dumps(cfg))
     (other / "model.safetensors").write_bytes((corr_run / "model.safetensors").read_bytes())
-    r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
+    r = lvs("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
     assert r.returncode == 2 and "trained at 128x128" in r.stderr
     cfg["model"]["resolution"] = 64
     (other / "config.json").write_text(json.dumps(cfg))
     (other / "model.safetensors").write_bytes(b"not a safetensors file")
-    r = cli("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
+    r = lvs("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
     assert r.returncode == 2 and "corrupt" in r.stderr and not (tmp_path / "e").exists()
     with pytest.raises(Exception, match="not a correspondence estimator"):
         gym.make("lvs/ServoNav-v0", resolution=64, correspondence=f"learned:{pre}")
-    r = cli("pretrain", "--dataset", test, "--model", "corr", "--out", tmp_path / "c")
+    r = lvs("pretrain", "--dataset", test, "--model", "corr", "--out", tmp_path / "c")
     assert r.returncode == 2 and "train split" in r.stderr
-    r = cli("pretrain", "--dataset", train, "--model", "corr", "--out", tmp_path / "c0", "--steps", 0)  # 0 is not "the default"
+    r = lvs("pretrain", "--dataset", train, "--model", "corr", "--out", tmp_path / "c0", "--steps", 0)  # 0 is not "the default"
     assert r.returncode == 2 and "--steps must be positive" in r.stderr and not (tmp_path / "c0").exists()
 
 
@@ -263,7 +259,7 @@ def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets,
 
     train, test = tiny_datasets
     pre = tmp_path / "pre-corr"
-    r = cli("pretrain", "--dataset", train, "--model", "lvs", "--corr", corr_run, "--out", pre, "--steps", 3, "--val", tiny_val)
+    r = lvs("pretrain", "--dataset", train, "--model", "lvs", "--corr", corr_run, "--out", pre, "--steps", 3, "--val", tiny_val)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((pre / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
     est, gt = TrainData.load(train, corr=corr_run), TrainData.load(train)  # the maps it trained on are the estimator's
@@ -272,15 +268,15 @@ def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets,
     assert not np.array_equal(est.corr, gt.corr)
     assert PolicyController.from_run(pre).source.estimate == "corr"  # and it reads them at test time by default
     gt_pre = tmp_path / "pre-gt"  # a policy trained on GT maps, finetuned on the estimate (--corr)
-    assert cli("pretrain", "--dataset", train, "--model", "lvs", "--out", gt_pre, "--steps", 2).returncode == 0
-    r = cli("finetune", "--init", gt_pre, "--corr", gt_pre, "--out", tmp_path / "bad", "--steps", 4)
+    assert lvs("pretrain", "--dataset", train, "--model", "lvs", "--out", gt_pre, "--steps", 2).returncode == 0
+    r = lvs("finetune", "--init", gt_pre, "--corr", gt_pre, "--out", tmp_path / "bad", "--steps", 4)
     assert r.returncode == 2 and "not a correspondence estimator" in r.stderr and not (tmp_path / "bad").exists()
     ft = tmp_path / "ft"
-    r = cli("finetune", "--init", gt_pre, "--corr", corr_run, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
+    r = lvs("finetune", "--init", gt_pre, "--corr", corr_run, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
             "--scene", "textured_0000", "--workers", 1, "--no-compile", "--threads", 1, "--val", tiny_val, "--eval-every", 4)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((ft / "best" / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
-    r = cli("pretrain", "--dataset", train, "--model", "siamese", "--corr", corr_run, "--out", tmp_path / "s")
+    r = lvs("pretrain", "--dataset", train, "--model", "siamese", "--corr", corr_run, "--out", tmp_path / "s")
     assert r.returncode == 2 and "--corr applies to --model lvs" in r.stderr and not (tmp_path / "s").exists()
 
 

@@ -11,10 +11,7 @@ import pytest
 
 from lvs.estimator import Estimator
 from train.data import TrainData
-
-
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True)
+from lvscli import lvs
 
 
 @pytest.mark.slow
@@ -67,7 +64,7 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
             np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
     _, test = tiny_datasets
     out = tmp_path / "ev"
-    r = cli("eval", "--dataset", test, "--out", out, "--episodes", 1, "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth")
+    r = lvs("eval", "--dataset", test, "--out", out, "--episodes", 1, "--compile", "--method", f"ibvs-corr:{corr_run}-gtdepth")
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "results.json").read_text())["compile"] is True and "compiling the estimator" in r.stderr
 

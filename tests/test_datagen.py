@@ -13,17 +13,13 @@ import pytest
 
 from lvs import features as F
 from lvs.correspondence import min_overlap
+from lvscli import lvs, one_line_exit2
 
 RES = 64
 
 
-def lvs_cmd(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True,
-                          timeout=600, **kw)
-
-
 def datagen(out, split="train", episodes=4, seed=0, workers=1, extra=()):
-    r = lvs_cmd("datagen", "--out", out, "--split", split, "--episodes", episodes, "--seed", seed,
+    r = lvs("datagen", "--out", out, "--split", split, "--episodes", episodes, "--seed", seed,
                 "--resolution", RES, "--workers", workers, "--shard-size", 2, *extra)
     assert r.returncode == 0, r.stderr[-3000:]
     return Path(out)
@@ -180,14 +176,6 @@ def test_killed_run_resumes_to_exactly_n_episodes(tmp_path):
     assert not work.exists()
 
 
-def _one_line_exit2(r):
-    assert r.returncode == 2, (r.returncode, r.stderr)
-    lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
-    assert len(lines) == 1, r.stderr
-    assert "Traceback" not in r.stderr
-    return lines[0]
-
-
 def test_bad_inputs_one_line_exit_2_and_nothing_touched(tmp_path, train_ds):
     def snapshot(p):
         return {str(f): f.stat().st_mtime_ns for f in Path(p).rglob("*")} if Path(p).exists() else None
@@ -208,8 +196,8 @@ def test_bad_inputs_one_line_exit_2_and_nothing_touched(tmp_path, train_ds):
     (other / "meta" / "info.json").write_text("{}")
     cases.append((["--out", other, "--overwrite"], "other files"))
     for args, needle in cases:
-        r = lvs_cmd("datagen", *args)
-        line = _one_line_exit2(r)
+        r = lvs("datagen", *args)
+        line = one_line_exit2(r)
         assert needle in line, line
     assert f.read_text() == "mine"
     assert (other / "meta" / "info.json").read_text() == "{}"

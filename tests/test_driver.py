@@ -10,7 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from lvs import features as F
-from test_datagen import RES, _one_line_exit2, datagen, lvs_cmd
+from lvscli import lvs, one_line_exit2
+from test_datagen import RES, datagen
 
 COLS = ["episode_index", "frame_index", F.ACTION, F.STATE, F.REWARD, F.ORACLE_VALUES, F.CORRESPONDENCE]
 
@@ -49,9 +50,9 @@ def test_another_driver_visits_other_states_labelled_by_the_oracle(plain, tmp_pa
 
 
 def test_a_bad_driver_is_one_line_and_writes_nothing(tmp_path):
-    r = lvs_cmd("datagen", "--out", tmp_path / "x", "--split", "train", "--episodes", 2, "--resolution", RES,
+    r = lvs("datagen", "--out", tmp_path / "x", "--split", "train", "--episodes", 2, "--resolution", RES,
                 "--driver", "no/such/run")
-    assert "unknown method" in _one_line_exit2(r)
+    assert "unknown method" in one_line_exit2(r)
     assert not (tmp_path / "x").exists()
 
 
@@ -86,12 +87,12 @@ def test_the_policy_pretrains_on_a_union_and_refuses_a_val_extra(plain, tmp_path
 
     driven = datagen(tmp_path / "ibvs-driven", episodes=2, extra=("--driver", "ibvs-gt4-constdepth"))
     out = tmp_path / "p"
-    r = lvs_cmd("pretrain", "--dataset", plain, "--extra-dataset", driven, "--out", out, "--steps", 2, "--batch-size", 4)
+    r = lvs("pretrain", "--dataset", plain, "--extra-dataset", driven, "--out", out, "--steps", 2, "--batch-size", 4)
     assert r.returncode == 0, r.stderr
     assert json.loads((out / "config.json").read_text())["identity"]["extra"] == [str(driven.resolve())]
-    r = lvs_cmd("pretrain", "--dataset", plain, "--out", out, "--steps", 2, "--batch-size", 4)  # same folder, no extra
+    r = lvs("pretrain", "--dataset", plain, "--out", out, "--steps", 2, "--batch-size", 4)  # same folder, no extra
     assert r.returncode == 2 and (out / "model.safetensors").exists()
     val = datagen(tmp_path / "val", split="val", episodes=1)
-    assert "train-split" in _one_line_exit2(lvs_cmd("pretrain", "--dataset", plain, "--extra-dataset", val,
+    assert "train-split" in one_line_exit2(lvs("pretrain", "--dataset", plain, "--extra-dataset", val,
                                                     "--out", tmp_path / "q", "--steps", 1))
     assert not (tmp_path / "q").exists()

@@ -1,7 +1,5 @@
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -10,6 +8,7 @@ from eval.ibvs import IBVS, interaction_matrix
 from lvs.camera import project, renderer_intrinsics, world_to_camera
 from lvs.episodes import Episode
 from lvs.geometry import step_pose, wrap
+from lvscli import lvs, one_line_exit2
 
 
 @pytest.fixture(scope="module")
@@ -66,13 +65,9 @@ def test_ibvs_gt_converges_on_easy_episodes():
     assert wins >= 7, wins
 
 
-def _lvs(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, timeout=900)
-
-
 def test_eval_oracle_and_results_contract(eval_dataset, tmp_path):
     out = tmp_path / "res"
-    r = _lvs("eval", "--dataset", eval_dataset, "--out", out, "--method", "oracle", "--method", "ibvs")
+    r = lvs("eval", "--dataset", eval_dataset, "--out", out, "--method", "oracle", "--method", "ibvs")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((out / "results.json").read_text())
     assert {"methods", "split", "seed"} <= set(res) and res["split"] == "test"
@@ -88,24 +83,19 @@ def test_eval_oracle_and_results_contract(eval_dataset, tmp_path):
 
 
 def test_eval_bad_inputs(eval_dataset, tiny_datasets, tmp_path):
-    def one_line(r, needle):
-        assert r.returncode == 2, r.stderr[-1500:]
-        lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
-        assert len(lines) == 1 and needle in lines[0], r.stderr
-
-    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "ibvs-foo-bar"), "unknown method")
-    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "nonsense"), "unknown method")
+    one_line_exit2(lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "ibvs-foo-bar"), "unknown method")
+    one_line_exit2(lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "a", "--method", "nonsense"), "unknown method")
     other = tmp_path / "other"
     other.mkdir()
     (other / "mine.txt").write_text("keep")
-    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", other, "--method", "oracle"), "other files")
+    one_line_exit2(lvs("eval", "--dataset", eval_dataset, "--out", other, "--method", "oracle"), "other files")
     assert (other / "mine.txt").read_text() == "keep"
     # a 64x64 policy on a dataset of another resolution
     from train.models import ModelConfig, build_model, save_model
 
     run_dir = tmp_path / "run128"
     save_model(build_model(ModelConfig(name="lvs", resolution=128)), run_dir)
-    one_line(_lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "b", "--method", run_dir), "resolution")
+    one_line_exit2(lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "b", "--method", run_dir), "resolution")
 
 
 def test_eval_of_a_run_with_corrupt_weights_is_one_line(eval_dataset, tmp_path):
@@ -114,7 +104,7 @@ def test_eval_of_a_run_with_corrupt_weights_is_one_line(eval_dataset, tmp_path):
     run_dir = tmp_path / "broken"
     save_model(build_model(ModelConfig(name="lvs", resolution=64)), run_dir)
     (run_dir / "model.safetensors").write_bytes(b"\xff" * 64)  # a header length far past the file
-    r = _lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", run_dir)
+    r = lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", run_dir)
     lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
     assert r.returncode == 2 and len(lines) == 1, r.stderr[-2000:]
     assert "model.safetensors" in lines[0] and "corrupt" in lines[0]
@@ -161,7 +151,7 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
     sib = run(PretrainConfig(dataset=train, model="locomotion", out=tmp_path / "loco64", steps=2, batch_size=8,
                              checkpoint_every=2))
     out = tmp_path / "res"
-    r = _lvs("eval", "--dataset", eval_dataset, "--out", out, "--episodes", 3, "--method", run_dir,
+    r = lvs("eval", "--dataset", eval_dataset, "--out", out, "--episodes", 3, "--method", run_dir,
              "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method",
              f"{run_dir}@sift", "--method", sib, "--video", 2)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -178,7 +168,7 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
         steps = sum(int(r_["steps"]) for r_ in csv.DictReader(f) if r_["method"] == "lvs64" and int(r_["episode"]) < 2)
     assert n_frames == steps + 2 * 4
     assert all(m["episodes"] == 3 for m in res["methods"].values())
-    r = _lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", f"{run_dir}@blur3")
+    r = lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", f"{run_dir}@blur3")
     assert r.returncode == 2 and "@blur3" in r.stderr
 
 
@@ -267,7 +257,7 @@ def test_keypoint_matches_do_not_depend_on_what_the_process_ran_before(textured_
 def test_eval_help_lists_every_variant():
     from eval.methods import IBVS_VARIANTS
 
-    r = _lvs("eval", "--help")
+    r = lvs("eval", "--help")
     assert r.returncode == 0
     flat = " ".join(r.stdout.split()).replace("│", "").replace(" ", "")
     for v in IBVS_VARIANTS + ["oracle", "@smoothK", "@dis", "@corr:CORR_RUN", "ibvs-corr:CORR_RUN-DEPTH"]:

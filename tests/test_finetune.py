@@ -10,18 +10,7 @@ import time
 
 import numpy as np
 import pytest
-
-
-def _lvs(*args, timeout=900):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
-
-
-def _one_line_exit2(r, needle):
-    assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
-    lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
-    assert len(lines) == 1 and needle in lines[0], r.stderr
-    return lines[0]
+from lvscli import lvs, one_line_exit2
 
 
 def test_replay_buffer_links_next_frames_per_stream_and_wraps():
@@ -104,7 +93,7 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tiny_
     assert torch.equal(a(x), b(x))
     # and evaluates through lvs eval like any policy
     res = tmp_path / "res"
-    r = _lvs("eval", "--dataset", test, "--out", res, "--method", out, "--method", f"{out}/best")
+    r = lvs("eval", "--dataset", test, "--out", res, "--method", out, "--method", f"{out}/best")
     assert r.returncode == 0, r.stderr[-2000:]
     methods = json.loads((res / "results.json").read_text())["methods"]
     assert set(methods) == {"ft", "ft-best"} and all(m["episodes"] == 3 for m in methods.values())
@@ -112,32 +101,32 @@ def test_finetune_from_pretrain_kill_resume_reload_and_eval(tiny_datasets, tiny_
 
 def test_finetune_bad_inputs(tiny_datasets, tmp_path):
     train, test = tiny_datasets
-    _one_line_exit2(_lvs("finetune", "--init", tmp_path / "missing", "--out", tmp_path / "a"), "does not exist")
-    _one_line_exit2(_lvs("finetune", "--init", train, "--out", tmp_path / "b"), "not a run directory")
+    one_line_exit2(lvs("finetune", "--init", tmp_path / "missing", "--out", tmp_path / "a"), "does not exist")
+    one_line_exit2(lvs("finetune", "--init", train, "--out", tmp_path / "b"), "not a run directory")
     ev = tmp_path / "evalrun"
     ev.mkdir()
     (ev / "config.json").write_text(json.dumps({"kind": "lvs-eval"}))
-    _one_line_exit2(_lvs("finetune", "--init", ev, "--out", tmp_path / "c"), "not an lvs pretrain or finetune run")
+    one_line_exit2(lvs("finetune", "--init", ev, "--out", tmp_path / "c"), "not an lvs pretrain or finetune run")
     from train.pretrain import PretrainConfig, run as pretrain
 
     init = pretrain(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "pre", steps=2, batch_size=8, checkpoint_every=2))
-    _one_line_exit2(_lvs("finetune", "--init", init, "--out", tmp_path / "d", "--resolution", "128"), "resolution")
+    one_line_exit2(lvs("finetune", "--init", init, "--out", tmp_path / "d", "--resolution", "128"), "resolution")
     loco = pretrain(PretrainConfig(dataset=train, model="locomotion", out=tmp_path / "loco", steps=1, batch_size=4, checkpoint_every=1))
-    _one_line_exit2(_lvs("finetune", "--init", loco, "--out", tmp_path / "e"), "locomotion")
-    _one_line_exit2(_lvs("finetune", "--out", tmp_path / "f"), "--init RUN")
-    _one_line_exit2(_lvs("finetune", "--model", "lvs", "--out", tmp_path / "g", "--reward", "bogus"), "--reward")
+    one_line_exit2(lvs("finetune", "--init", loco, "--out", tmp_path / "e"), "locomotion")
+    one_line_exit2(lvs("finetune", "--out", tmp_path / "f"), "--init RUN")
+    one_line_exit2(lvs("finetune", "--model", "lvs", "--out", tmp_path / "g", "--reward", "bogus"), "--reward")
     # a 128x128 test set for a 64x64 policy
     from datagen.generate import DatagenConfig, run as datagen
 
     t128 = datagen(DatagenConfig(out=tmp_path / "t128", split="test", episodes=1, seed=0, resolution=128, shard_size=1))
-    _one_line_exit2(_lvs("finetune", "--init", init, "--out", tmp_path / "h", "--val", t128), "resolution")
+    one_line_exit2(lvs("finetune", "--init", init, "--out", tmp_path / "h", "--val", t128), "resolution")
     # nothing is chosen on the test split
-    line = _one_line_exit2(_lvs("finetune", "--init", init, "--out", tmp_path / "i", "--val", test), "test-split")
+    line = one_line_exit2(lvs("finetune", "--init", init, "--out", tmp_path / "i", "--val", test), "test-split")
     assert "--split val" in line and not (tmp_path / "i").exists()
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
-    _one_line_exit2(_lvs("finetune", "--init", init, "--out", mine), "other files")
+    one_line_exit2(lvs("finetune", "--init", init, "--out", mine), "other files")
     assert (mine / "notes.txt").read_text() == "keep"
 
 
@@ -153,7 +142,7 @@ def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
     init = pretrain(PretrainConfig(dataset=train, model="lvs", out=tmp_path / "pre", steps=60, batch_size=64,
                                    checkpoint_every=60))
     out = tmp_path / "ft"
-    r = _lvs("finetune", "--init", init, "--out", out, "--steps", "4000", "--val", test, "--eval-every", "1000",
+    r = lvs("finetune", "--init", init, "--out", out, "--steps", "4000", "--val", test, "--eval-every", "1000",
              "--checkpoint-every", "1000", "--learning-starts", "500", "--lr", "1e-4", "--threads", "1", timeout=3600)
     assert r.returncode == 0, r.stderr[-2000:]
     evals = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if "eval_success_rate" in l]
@@ -162,7 +151,7 @@ def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
 
 
 def _short_finetune(init, out, *extra):
-    return _lvs("finetune", "--init", init, "--out", out, "--steps", "8", "--batch-size", "16", "--learning-starts", "32",
+    return lvs("finetune", "--init", init, "--out", out, "--steps", "8", "--batch-size", "16", "--learning-starts", "32",
                 "--buffer-size", "200", "--scene", "textured_0000", "--workers", "0", "--no-compile", "--threads", "1",
                 *extra)
 
@@ -184,7 +173,7 @@ def test_finetune_of_a_coords_hidden_head_run_trains_and_evaluates(tiny_datasets
     model = json.loads((out / "config.json").read_text())["model"]
     assert model["coords"] is True and bool(model["memory"]) == (option == "memory")
     res = tmp_path / "res"
-    r = _lvs("eval", "--dataset", test, "--out", res, "--method", out)
+    r = lvs("eval", "--dataset", test, "--out", res, "--method", out)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((res / "results.json").read_text())["methods"]["ft"]["episodes"] == 3
 
@@ -209,7 +198,7 @@ def test_finetune_evaluates_with_the_val_datasets_own_step_limit(tiny_datasets, 
     evals = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if "eval_steps" in l]
     assert len(evals) == 2 and all(e["eval_steps"] <= 3 for e in evals), evals
     res = tmp_path / "res"
-    assert _lvs("eval", "--dataset", short, "--out", res, "--method", out).returncode == 0
+    assert lvs("eval", "--dataset", short, "--out", res, "--method", out).returncode == 0
     assert json.loads((res / "results.json").read_text())["methods"]["ft"]["steps"] <= 3
 
 

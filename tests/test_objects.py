@@ -3,8 +3,6 @@ their definition, datagen writes them in the LeRobot schema, eval scores object 
 
 import dataclasses
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -15,12 +13,9 @@ from lvs.errors import UserError
 from lvs.objects import OBJECT_SHARE, crop_box, iou, jitter_box, object_labels, reached, size_ratio
 from lvs.rollout import run_episode
 from lvs.sim import World
+from lvscli import lvs, one_line_exit2
 
 SCENE = "textured_0000"
-
-
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +118,7 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out = tmp_path / "obj"
-    r = cli("datagen", "--split", "test", "--scene", "textured_1000", "--episodes", 2, "--resolution", 64, "--goal", "object", "--out", out)
+    r = lvs("datagen", "--split", "test", "--scene", "textured_1000", "--episodes", 2, "--resolution", 64, "--goal", "object", "--out", out)
     assert r.returncode == 0, r.stderr[-2000:]
     meta = json.loads((out / "meta" / "lvs.json").read_text())
     assert meta["goal"] == "object" and all(e["extra"]["goal_object"] >= 0 and e["oracle_steps"] >= 3 for e in meta["episodes"])
@@ -134,19 +129,19 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
     card = (out / "README.md").read_text()
     assert "object crops" in card and "--scene textured_1000" in card  # the card's command makes this dataset
     ev = tmp_path / "ev"
-    r = cli("eval", "--dataset", out, "--out", ev, "--method", "oracle", "--method", "ibvs@box0.3")
+    r = lvs("eval", "--dataset", out, "--out", ev, "--method", "oracle", "--method", "ibvs@box0.3")
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((ev / "results.json").read_text())["methods"]
     assert res["oracle"]["object_episodes"] == 2 and res["oracle"]["object_success_rate"] == 1.0  # datagen kept pairs the oracle reaches
     assert res["ibvs@box0.3"]["object_episodes"] == 2 and res["oracle"]["task_success_rate"] == 1.0
-    r = cli("eval", "--dataset", out, "--out", tmp_path / "det", "--suite", "detector", "--method", "ibvs")
+    r = lvs("eval", "--dataset", out, "--out", tmp_path / "det", "--suite", "detector", "--method", "ibvs")
     assert r.returncode == 0, r.stderr[-2000:]
     det = json.loads((tmp_path / "det" / "results.json").read_text())["methods"]
     assert sorted(det) == sorted(["ibvs", "ibvs@box0.05", "ibvs@box0.1", "ibvs@box0.2", "ibvs@box0.3", "ibvs@part0.25", "ibvs@part0.5"])
     assert all(m["object_episodes"] == 2 for m in det.values()) and (tmp_path / "det" / "detector.png").stat().st_size > 0
     assert "| ibvs | 1 |" in (tmp_path / "det" / "detector.md").read_text()
-    r = cli("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
-    assert r.returncode == 2 and "needs whole-view goals" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = lvs("eval", "--dataset", out, "--out", tmp_path / "c", "--suite", "corr")  # needs whole-view goals
+    one_line_exit2(r, "needs whole-view goals")
     assert "object reached" in (ev / "results.md").read_text()
     from eval.page import write
 
@@ -154,16 +149,17 @@ def test_datagen_object_goals_lerobot_schema_and_eval(tmp_path):
 
 
 def test_detector_suite_needs_object_goals(tiny_datasets, tmp_path):
-    r = cli("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "ibvs")
-    assert r.returncode == 2 and "has none" in r.stderr and len(r.stderr.strip().splitlines()) == 1 and not (tmp_path / "d").exists()
-    r = cli("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "oracle")
+    r = lvs("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "ibvs")
+    one_line_exit2(r, "has none")
+    assert not (tmp_path / "d").exists()
+    r = lvs("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "oracle")
     assert r.returncode == 2 and "does not read the crop" in r.stderr and not (tmp_path / "d").exists()
 
 
 def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):
-    r = cli("datagen", "--split", "test", "--scene", "nontextured_1000", "--episodes", 1, "--resolution", 64, "--goal", "object",
+    r = lvs("datagen", "--split", "test", "--scene", "nontextured_1000", "--episodes", 1, "--resolution", 64, "--goal", "object",
             "--out", tmp_path / "x")
-    assert r.returncode == 2 and "no furniture" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    one_line_exit2(r, "no furniture")
     assert not (tmp_path / "x").exists()
     with pytest.raises(ValueError, match="needs furniture"):
         ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="object")
@@ -183,7 +179,7 @@ def test_finetune_goal_reaches_the_training_env(tmp_path):
     assert env_kwargs(FinetuneConfig(out=tmp_path / "v", model="lvs"), 128)["goal"] == "view"
     with pytest.raises(UserError, match="no furniture"):
         FinetuneConfig(out=tmp_path / "o", model="lvs", goal="object")  # the default train scenes include nontextured ones
-    r = cli("finetune", "--model", "lvs", "--goal", "objects", "--out", tmp_path / "x")
+    r = lvs("finetune", "--model", "lvs", "--goal", "objects", "--out", tmp_path / "x")
     assert r.returncode == 2 and "unknown --goal" in r.stderr and not (tmp_path / "x").exists()
 
 
@@ -209,15 +205,15 @@ def test_crop_share_draws_crops_on_furnished_scenes_and_view_goals_anywhere(tmp_
     with pytest.raises(ValueError, match="needs furniture"):
         ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="mixed", crop_share=0.5)
     assert env_kwargs(FinetuneConfig(out=tmp_path / "ft", model="lvs", goal="mixed", crop_share=0.5), 128)["crop_share"] == 0.5
-    r = cli("finetune", "--model", "lvs", "--crop-share", "0.5", "--out", tmp_path / "x")
+    r = lvs("finetune", "--model", "lvs", "--crop-share", "0.5", "--out", tmp_path / "x")
     assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "x").exists()
     # datagen: the env draws the scenes, so a crop share of 1 is all crops even on a split with bare scenes
-    r = cli("datagen", "--split", "val", "--goal", "mixed", "--crop-share", 1, "--episodes", 2, "--resolution", 64,
+    r = lvs("datagen", "--split", "val", "--goal", "mixed", "--crop-share", 1, "--episodes", 2, "--resolution", 64,
             "--out", tmp_path / "d")
     assert r.returncode == 0, r.stderr
     meta = json.loads((tmp_path / "d" / "meta" / "lvs.json").read_text())
     assert all(e["extra"]["goal_object"] >= 0 and e["scene"].startswith("textured") for e in meta["episodes"])
-    r = cli("datagen", "--split", "val", "--crop-share", 0.5, "--episodes", 2, "--resolution", 64, "--out", tmp_path / "v")
+    r = lvs("datagen", "--split", "val", "--crop-share", 0.5, "--episodes", 2, "--resolution", 64, "--out", tmp_path / "v")
     assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "v").exists()
 
 

@@ -144,7 +144,6 @@ def test_pbvs_valid_option_thresholds_the_estimators_matches():
     assert 0 < counts[1] < counts[0], counts
 
 
-
 def test_pbvs_mirror_option_averages_the_estimate_with_the_mirrored_pairs():
     """``@mirror``: the estimator's map of a real rendered pair, averaged with that of the pair
     flipped left-right, is valid only where both are; a map consistent with its mirror is unchanged."""

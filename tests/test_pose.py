@@ -11,20 +11,17 @@ import numpy as np
 import pytest
 
 from lvs.errors import UserError
+from lvscli import lvs, one_line_exit2
 
 CORR = "models/corr-128-ft"
 SMALL = ("--model", "pose", "--corr", CORR, "--pairs", 24, "--val-pairs", 8, "--steps", 6, "--round-steps", 4, "--dagger-episodes", 1,
          "--batch-size", 8, "--eval-every", 3, "--checkpoint-every", 2, "--pose-width", 8)
 
 
-def cli(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True)
-
-
 @pytest.fixture(scope="module")
 def pose_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("pose") / "pose"
-    r = cli("pretrain", "--out", out, "--rounds", 0, *SMALL)
+    r = lvs("pretrain", "--out", out, "--rounds", 0, *SMALL)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -101,7 +98,7 @@ def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
 
     cfg = json.loads((pose_run / "config.json").read_text())
     assert cfg["kind"] == "lvs-pose" and cfg["model"]["corr"] == CORR and cfg["round"] == 0
-    r = cli("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
+    r = lvs("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
     assert r.returncode == 0, r.stderr
     rows = [json.loads(x) for x in (pose_run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in rows if "loss" in x] == [6, 10] and any("dagger_states" in x for x in rows)
@@ -113,7 +110,7 @@ def test_run_folder_extends_by_dagger_and_resumes_exactly(pose_run):
 
     shutil.rmtree(pose_run / "rounds" / "r1")
     shutil.rmtree(pose_run / "checkpoints" / "r1-0000004")
-    r = cli("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
+    r = lvs("pretrain", "--out", pose_run, "--rounds", 1, *SMALL)
     assert r.returncode == 0, r.stderr
     assert "2/4" in r.stderr.split("pose round 1")[1][:80]  # it resumed from step 2, not from the start
     w2 = load_file(str(pose_run / "rounds" / "r1" / "model.safetensors"))
@@ -133,7 +130,7 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
     del small[i : i + 2]
     out = tmp_path / "ds"
     servo = "@keep0.2@reach0.2@search8@safe:models/clearance-128@clear0.4"
-    r = cli("pretrain", "--out", out, "--rounds", 1, "--init", pose_run, "--dagger-servo", servo, "--seed", 3, *small)
+    r = lvs("pretrain", "--out", out, "--rounds", 1, "--init", pose_run, "--dagger-servo", servo, "--seed", 3, *small)
     assert r.returncode == 0, r.stderr
     w0, init = load_file(str(out / "rounds" / "r0" / "model.safetensors")), load_file(str(pose_run / "model.safetensors"))
     assert w0.keys() == init.keys() and all(np.array_equal(w0[k], init[k]) for k in w0)
@@ -146,23 +143,23 @@ def test_init_and_dagger_servo_drive_the_deployed_servo_from_given_weights(pose_
     bare = tmp_path / "bare"  # the same round driven by the bare regressor: a check that vetoes nearly every action changes the states
     strict = servo.replace("@clear0.4", "@clear0.99")
     for run, opts in ((bare, []), (tmp_path / "strict", ["--dagger-servo", strict])):
-        assert cli("pretrain", "--out", run, "--rounds", 1, "--init", pose_run, "--seed", 3, *opts, *small).returncode == 0
+        assert lvs("pretrain", "--out", run, "--rounds", 1, "--init", pose_run, "--seed", 3, *opts, *small).returncode == 0
     a, b = np.load(bare / "dagger" / "d1.npz")["pose"], np.load(tmp_path / "strict" / "dagger" / "d1.npz")["pose"]
     assert a.shape != b.shape or not np.array_equal(a, b)
     for args, msg in ((("--dagger-servo", "mirror"), "starting with @"), (("--dagger-servo", "@bogus"), "unknown pose-regressor option"),
                       (("--corr", "models/corr-128-ft4"), "reads the maps of"), (("--pose-width", 16), "drop --pose-width"),
                       (("--steps", 5), "drop --pose-width, --pose-inputs, --steps"), (("--init", "nope"), "--init nope does not exist")):
         rest = small[:2] + small[4:] if args[0] == "--corr" else small
-        r = cli("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        r = lvs("pretrain", "--out", tmp_path / "bad", "--init", pose_run, *rest, *args)
+        one_line_exit2(r, msg)
     assert not (tmp_path / "bad").exists()
     for opts, msg in (("@bogus", "--dagger-servo: unknown pose-regressor option @bogus in '@bogus'"),
                       ("@mirror@safe:nope", "@safe:nope does not exist; give a clearance run folder")):  # no --init: caught before round 0 trains
-        r = cli("pretrain", "--out", tmp_path / "bad", *small, "--dagger-servo", opts)
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (opts, r.stderr)
+        r = lvs("pretrain", "--out", tmp_path / "bad", *small, "--dagger-servo", opts)
+        one_line_exit2(r, msg)
     assert not (tmp_path / "bad").exists()
-    r = cli("pretrain", "--out", tmp_path / "bad@x", "--init", pose_run, *small, "--dagger-servo", "@mirror")  # a method string would split it
-    assert r.returncode == 2 and "holds @ or +" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    r = lvs("pretrain", "--out", tmp_path / "bad@x", "--init", pose_run, *small, "--dagger-servo", "@mirror")  # a method string would split it
+    one_line_exit2(r, "holds @ or +")
     assert not (tmp_path / "bad@x").exists()
 
 
@@ -170,13 +167,13 @@ def test_the_regressor_servos_in_lvs_eval(pose_run, tmp_path):
     from datagen.generate import DatagenConfig, run
 
     test = run(DatagenConfig(out=tmp_path / "test", split="test", episodes=2, seed=1, resolution=128, shard_size=2))
-    r = cli("eval", "--dataset", test, "--out", tmp_path / "ev", "--method", pose_run, "--method", f"{pose_run}@kbeta-0.1@turn30")
+    r = lvs("eval", "--dataset", test, "--out", tmp_path / "ev", "--method", pose_run, "--method", f"{pose_run}@kbeta-0.1@turn30")
     assert r.returncode == 0, r.stderr
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert list(res["methods"]) == [str(pose_run), f"{pose_run}@kbeta-0.1@turn30"]
     assert all(m["episodes"] == 2 for m in res["methods"].values())
     # the results page takes the run folder beside its evaluation
-    r = cli("report", "page", tmp_path / "ev", pose_run, "--out", tmp_path / "page")
+    r = lvs("report", "page", tmp_path / "ev", pose_run, "--out", tmp_path / "page")
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "page" / "README.md").read_text()
     import re
@@ -196,8 +193,8 @@ def test_bad_pose_input_is_one_line_and_exit_2(pose_run, tmp_path):
                       (("--model", "pose", "--corr", CORR, "--pose-inputs", "depth"), "--pose-inputs must be one of map, native, rgb"),
                       (("--model", "pose", "--corr", CORR, "--no-augment", "--smooth", 3), "drop --augment, --smooth"),
                       (("--model", "lvs",), "give --dataset"), (("--model", "pose", "--corr", CORR, "--reverse", 0.3), "use it with --model corr")):
-        r = cli("pretrain", *args, "--out", tmp_path / "bad")
-        assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        r = lvs("pretrain", *args, "--out", tmp_path / "bad")
+        one_line_exit2(r, msg)
     assert not (tmp_path / "bad").exists()
     for method, msg in ((f"{pose_run}@kbetax", "unknown pose-regressor option"), (f"{pose_run}@turn90", "0 < @turn <= 45"),
                         (f"{pose_run}@keep1.5", "@keep's co-visible share must be in"), (f"{pose_run}@odo@keep0.2", "use one"),
@@ -325,38 +322,3 @@ def test_odo_steers_by_the_fused_readings_and_tracks_the_env_pose(pose_run):
     with pytest.raises(UserError, match="sigma must be positive"):
         make_controller(f"{pose_run}@odo0", 128)
 
-
-def test_corr_option_points_every_regressor_at_another_estimator(pose_run, tmp_path):
-    """``RUN@corr:CORR_RUN`` reads CORR_RUN's maps: the same reading as a copy of RUN whose config
-    names CORR_RUN, one estimate shared by an ensemble's members, and a clear error for a folder
-    that is missing or not an estimator."""
-    import shutil
-
-    from eval.methods import make_controller
-    from lvs.env import ServoNavEnv
-
-    a, c = pose_run / "rounds" / "r0", tmp_path / "c"
-    shutil.copytree(a, c)
-    cfg = json.loads((c / "config.json").read_text())
-    cfg["model"]["corr"] = "models/corr-128-ft2"
-    (c / "config.json").write_text(json.dumps(cfg))
-    over = make_controller(f"{a}@corr:models/corr-128-ft2@mirror", 128)
-    assert over.estimator.run == Path("models/corr-128-ft2") and over.name == "pose-r0@corr:corr-128-ft2@mirror"
-    env = ServoNavEnv(scenes="val", resolution=128)
-    try:
-        obs, _ = env.reset(seed=3)
-    finally:
-        env.close()
-    copy = make_controller(f"{c}@mirror", 128)
-    assert over.act(obs, {}) == copy.act(obs, {}) and over.last_pose == pytest.approx(copy.last_pose, abs=1e-6)
-    assert make_controller(str(a), 128).estimator.run == Path(CORR)  # without the option: the estimator it was trained on
-    both = make_controller(f"{a}+{c}@corr:models/corr-128-ft2", 128)
-    assert len(both.readers) == 1 and both.estimator.run == Path("models/corr-128-ft2")
-    for method, msg in ((f"{a}@corr:{tmp_path / 'none'}", "needs an existing estimator"), (f"{a}@corr:", "needs an existing estimator"),
-                        (f"{a}@corr:{pose_run}", "not a correspondence estimator")):
-        with pytest.raises(UserError, match=msg):
-            make_controller(method, 128)
-    from eval.methods import check_pose_servo
-
-    with pytest.raises(UserError, match="give that estimator as --corr"):  # DAgger rolls out on the maps it trains on
-        check_pose_servo("@mirror@corr:models/corr-128-ft2", 128)

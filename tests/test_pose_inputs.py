@@ -5,12 +5,14 @@ real training at small sizes. The run folder, DAgger and the servo options are `
 import json
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lvs.errors import UserError
-from test_pose import CORR, SMALL, cli
+from lvscli import lvs
+from test_pose import CORR, SMALL
 
 
 def test_mirror_averages_the_reading_with_that_of_the_flipped_pair():
@@ -96,7 +98,7 @@ def trains_through_dagger(tmp_path, monkeypatch, inputs: str, channels: int) -> 
     their own name, and its visited states have ``channels`` input channels."""
     monkeypatch.setenv("LVS_CACHE", str(tmp_path / "cache"))
     run = tmp_path / inputs
-    r = cli("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", inputs, *SMALL)
+    r = lvs("pretrain", "--out", run, "--rounds", 1, "--pose-inputs", inputs, *SMALL)
     assert r.returncode == 0, r.stderr
     assert json.loads((run / "config.json").read_text())["model"]["inputs"] == inputs
     assert np.load(run / "dagger" / "d1.npz")["x"].shape[1] == channels
@@ -156,13 +158,10 @@ def test_rgb_inputs_carry_both_images_mirror_and_recolour_them_as_pairs(tmp_path
     trains_through_dagger(tmp_path, monkeypatch, "rgb", 9)
 
 
-
 def test_every_shipped_pose_regressor_loads_with_the_estimator_it_was_trained_on():
     """Each ``models/pose-128*`` folder names its estimator relative to itself (``../corr-128-…``),
     that estimator's weights are the ones the run was trained on (``identity.estimator``, the hash
     of its files), and the folder drives as an ``lvs eval`` method on a real render."""
-    from pathlib import Path
-
     from eval.methods import make_controller
     from lvs.env import ServoNavEnv
     from lvs.geometry import NUM_ACTIONS
@@ -203,3 +202,40 @@ def test_kalpha_scales_the_bearing_term_of_the_steering_law():
     assert HEADING_OFFSETS[strong.steer(alpha, psi)] > HEADING_OFFSETS[plain.steer(alpha, psi)]
     with pytest.raises(UserError, match="@kalpha must be positive"):
         make_controller("models/pose-128@kalpha0", 128)
+
+
+def test_corr_option_points_every_regressor_at_another_estimator(tmp_path):
+    """``RUN@corr:CORR_RUN`` reads CORR_RUN's maps: the same reading as a copy of RUN whose config
+    names CORR_RUN, one estimate shared by an ensemble's members, and a clear error for a folder
+    that is missing or not an estimator."""
+    import shutil
+
+    from eval.methods import make_controller
+    from lvs.env import ServoNavEnv
+
+    a, c = Path("models/pose-128"), tmp_path / "c"  # trained on models/corr-128-ft2's maps
+    shutil.copytree(a, c)
+    cfg = json.loads((c / "config.json").read_text())
+    cfg["model"]["corr"] = str(Path(CORR).resolve())
+    (c / "config.json").write_text(json.dumps(cfg))
+    over = make_controller(f"{a}@corr:{CORR}@mirror", 128)
+    assert over.estimator.run == Path(CORR) and over.name == "pose-128@corr:corr-128-ft@mirror"
+    env = ServoNavEnv(scenes="val", resolution=128)
+    try:
+        obs, _ = env.reset(seed=3)
+    finally:
+        env.close()
+    copy = make_controller(f"{c}@mirror", 128)
+    assert over.act(obs, {}) == copy.act(obs, {}) and over.last_pose == pytest.approx(copy.last_pose, abs=1e-6)
+    trained = make_controller(str(a), 128).estimator.run  # without the option: the estimator it was trained on
+    assert trained.resolve() == Path("models/corr-128-ft2").resolve()
+    both = make_controller(f"{a}+{c}@corr:{CORR}", 128)
+    assert len(both.readers) == 1 and both.estimator.run == Path(CORR)
+    for method, msg in ((f"{a}@corr:{tmp_path / 'none'}", "needs an existing estimator"), (f"{a}@corr:", "needs an existing estimator"),
+                        (f"{a}@corr:{a}", "not a correspondence estimator")):
+        with pytest.raises(UserError, match=msg):
+            make_controller(method, 128)
+    from eval.methods import check_pose_servo
+
+    with pytest.raises(UserError, match="give that estimator as --corr"):  # DAgger rolls out on the maps it trains on
+        check_pose_servo(f"@mirror@corr:{CORR}", 128)

@@ -12,6 +12,7 @@ import torch
 from train.data import TrainData, model_inputs
 from train.models import MAP_SIZE, MODEL_NAMES, ModelConfig, Perception, build_model, load_model, save_model
 from train.pretrain import PretrainConfig, run
+from lvscli import lvs, one_line_exit2
 
 
 @pytest.mark.parametrize("res,pools", [(256, 3), (128, 2), (64, 1)])
@@ -64,10 +65,6 @@ def test_pretrain_run_writes_the_run_directory(tiny_datasets, tiny_val, tmp_path
     assert m.cfg.name == name
 
 
-def _lvs(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, timeout=600)
-
-
 def test_resume_after_kill_continues_from_last_checkpoint(tiny_datasets, tmp_path):
     train, _ = tiny_datasets
     out = tmp_path / "run"
@@ -92,21 +89,14 @@ def test_resume_after_kill_continues_from_last_checkpoint(tiny_datasets, tmp_pat
     assert json.loads((out / "checkpoints" / "step-0000060" / "state.json").read_text())["step"] == 60
 
 
-def _one_line_exit2(r, needle):
-    assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
-    lines = [l for l in r.stderr.strip().splitlines() if l.strip()]
-    assert len(lines) == 1 and needle in lines[0], r.stderr
-    return lines[0]
-
-
 def test_bad_inputs(tiny_datasets, tmp_path):
     train, test = tiny_datasets
-    _one_line_exit2(_lvs("pretrain", "--dataset", tmp_path / "nope", "--out", tmp_path / "r1"), "does not exist")
+    one_line_exit2(lvs("pretrain", "--dataset", tmp_path / "nope", "--out", tmp_path / "r1"), "does not exist")
     foreign = tmp_path / "foreign"
     (foreign / "meta").mkdir(parents=True)
     (foreign / "meta" / "info.json").write_text("{}")
-    _one_line_exit2(_lvs("pretrain", "--dataset", foreign, "--out", tmp_path / "r2"), "not an lvs dataset")
-    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--model", "resnet", "--out", tmp_path / "r3"), "--model")
+    one_line_exit2(lvs("pretrain", "--dataset", foreign, "--out", tmp_path / "r2"), "not an lvs dataset")
+    one_line_exit2(lvs("pretrain", "--dataset", train, "--model", "resnet", "--out", tmp_path / "r3"), "--model")
     # resolution mismatch between train and val
     meta_path = test / "meta" / "lvs.json"
     other = tmp_path / "test256"
@@ -114,23 +104,23 @@ def test_bad_inputs(tiny_datasets, tmp_path):
     m = json.loads(meta_path.read_text())
     m["resolution"] = 256
     (other / "meta" / "lvs.json").write_text(json.dumps(m))
-    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--val", other, "--out", tmp_path / "r4"), "resolution")
+    one_line_exit2(lvs("pretrain", "--dataset", train, "--val", other, "--out", tmp_path / "r4"), "resolution")
     # nothing is chosen on the test split
-    line = _one_line_exit2(_lvs("pretrain", "--dataset", train, "--val", test, "--out", tmp_path / "r6"), "test-split")
+    line = one_line_exit2(lvs("pretrain", "--dataset", train, "--val", test, "--out", tmp_path / "r6"), "test-split")
     assert "--split val" in line and not (tmp_path / "r6").exists()
     # corrupt checkpoint
     out = tmp_path / "r5"
-    r = _lvs("pretrain", "--dataset", train, "--out", out, "--steps", "4", "--batch-size", "8", "--checkpoint-every", "2")
+    r = lvs("pretrain", "--dataset", train, "--out", out, "--steps", "4", "--batch-size", "8", "--checkpoint-every", "2")
     assert r.returncode == 0, r.stderr[-1000:]
     (out / "checkpoints" / "step-0000004" / "model.safetensors").write_bytes(b"garbage")
-    _one_line_exit2(_lvs("pretrain", "--dataset", train, "--out", out, "--steps", "8", "--batch-size", "8",
+    one_line_exit2(lvs("pretrain", "--dataset", train, "--out", out, "--steps", "8", "--batch-size", "8",
                          "--checkpoint-every", "2"), "corrupt")
 
 
 def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tiny_datasets, tmp_path):
     train, _ = tiny_datasets
     out = tmp_path / "nan"
-    r = _lvs("pretrain", "--dataset", train, "--out", out, "--steps", "50", "--batch-size", "8",
+    r = lvs("pretrain", "--dataset", train, "--out", out, "--steps", "50", "--batch-size", "8",
              "--checkpoint-every", "1", "--lr", "1e30")
     assert r.returncode == 3, r.stderr[-1000:]
     assert "Traceback" not in r.stderr and "kept the checkpoint" in r.stderr

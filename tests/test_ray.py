@@ -16,16 +16,12 @@ from pathlib import Path
 import pytest
 
 import lvs.backend  # noqa: F401  (sets RAY_ENABLE_UV_RUN_RUNTIME_ENV before Ray is imported, as the CLI does)
+from lvscli import lvs
 
 ray = pytest.importorskip("ray", reason="the Ray extra is not installed (uv sync --extra ray)")
 
 RES = 64
 ARGS = ["--split", "train", "--episodes", "6", "--seed", "4", "--resolution", str(RES), "--shard-size", "2"]
-
-
-def lvs(*args, timeout=600, **kw):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout, **kw)
 
 
 def datagen_ds(folder: Path, *extra) -> Path:

@@ -1,22 +1,15 @@
 """`lvs report page`: real runs and a real evaluation, the page opened in headless Chromium."""
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from lvscli import lvs
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
-
-
-def _lvs(*args):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True,
-                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
 
 
 def browser_check(index: Path, screenshot: Path | None = None) -> dict:
@@ -55,7 +48,7 @@ def report_inputs(tiny_datasets, tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     runs = [run(PretrainConfig(dataset=train, model="lvs", out=root / f"lvs-s{s}", steps=3, batch_size=16, seed=s,
                                checkpoint_every=3)) for s in (0, 1)]
-    r = _lvs("eval", "--dataset", test, "--out", root / "ev", "--method", "oracle", "--method", runs[0],
+    r = lvs("eval", "--dataset", test, "--out", root / "ev", "--method", "oracle", "--method", runs[0],
              "--method", runs[1], "--method", f"{runs[0]}@smooth5", "--video", 1)
     assert r.returncode == 0, r.stderr[-2000:]
     return root, runs, root / "ev"
@@ -64,7 +57,7 @@ def report_inputs(tiny_datasets, tmp_path_factory):
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run installs it)")
 def test_report_page_renders_every_asset(report_inputs, tmp_path):
     root, runs, ev = report_inputs
-    r = _lvs("report", "page", ev, *runs, "--out", tmp_path / "report")
+    r = lvs("report", "page", ev, *runs, "--out", tmp_path / "report")
     assert r.returncode == 0, r.stderr[-2000:]
     md = (tmp_path / "report" / "README.md").read_text()
     # the two seeds are one row with two seeds; each seed's Wilson interval is shown
@@ -84,25 +77,25 @@ def test_report_page_renders_every_asset(report_inputs, tmp_path):
 def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
     root, runs, ev = report_inputs
     out = tmp_path / "report"
-    r = _lvs("report", "page", ev, tmp_path, "--out", out)  # tmp_path is neither a run nor an evaluation
+    r = lvs("report", "page", ev, tmp_path, "--out", out)  # tmp_path is neither a run nor an evaluation
     assert r.returncode == 2 and str(tmp_path) in r.stderr and "neither a run folder" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
     from datagen.generate import DatagenConfig, run
 
     other_test = run(DatagenConfig(out=tmp_path / "test2", split="test", episodes=2, seed=5, resolution=64, shard_size=2))
     other = tmp_path / "ev-test2"
-    assert _lvs("eval", "--dataset", other_test, "--out", other, "--method", "oracle").returncode == 0
-    r = _lvs("report", "page", ev, other, "--out", out)
+    assert lvs("eval", "--dataset", other_test, "--out", other, "--method", "oracle").returncode == 0
+    r = lvs("report", "page", ev, other, "--out", out)
     assert r.returncode == 2 and "different test datasets" in r.stderr and not out.exists()
     # a val-split evaluation goes on the page beside the test one, marked as a choice, not a score
     val_ev = tmp_path / "ev-val"
-    assert _lvs("eval", "--dataset", tiny_val, "--out", val_ev, "--method", "oracle").returncode == 0
-    assert _lvs("report", "page", ev, val_ev, "--out", out).returncode == 0
+    assert lvs("eval", "--dataset", tiny_val, "--out", val_ev, "--method", "oracle").returncode == 0
+    assert lvs("report", "page", ev, val_ev, "--out", out).returncode == 0
     md = (out / "README.md").read_text()
     assert md.index("Choices made on val (not scores)") < md.index("(ev-val) - val split")
     assert md.index("Scored on") < md.index("Choices made on val")
     before = (out / "index.html").read_text()
-    r = _lvs("report", "page", *runs, "--out", out)
+    r = lvs("report", "page", *runs, "--out", out)
     assert r.returncode == 2 and "--overwrite" in r.stderr and (out / "index.html").read_text() == before
 
 
@@ -155,8 +148,8 @@ def test_seeds_scored_in_different_folders_are_one_row_across_them(report_inputs
     _, test = tiny_datasets
     evs = [tmp_path / f"ev-s{k}" for k in (0, 1)]
     for ev, run in zip(evs, runs):
-        assert _lvs("eval", "--dataset", test, "--out", ev, "--method", run, "--method", "oracle").returncode == 0
-    r = _lvs("report", "page", *evs, "--out", tmp_path / "page")
+        assert lvs("eval", "--dataset", test, "--out", ev, "--method", run, "--method", "oracle").returncode == 0
+    r = lvs("report", "page", *evs, "--out", tmp_path / "page")
     assert r.returncode == 0, r.stderr[-2000:]
     md = (tmp_path / "page" / "README.md").read_text()
     head, folders = md.split("## Evaluation (ev-s0)")
@@ -167,5 +160,5 @@ def test_seeds_scored_in_different_folders_are_one_row_across_them(report_inputs
     assert "| 2 |" in row and all(f"s{k}: {100 * v:.1f} [" in row for k, v in enumerate(rates)), row
     assert sum(line.startswith("| oracle |") for line in head.splitlines()) == 1  # one method in both folders: one row
     assert all(line.split("|")[2].strip() == "1" for line in folders.splitlines() if line.startswith("| lvs |"))
-    r = _lvs("report", "page", evs[0], "--out", tmp_path / "one")  # nothing to group across: no such table
+    r = lvs("report", "page", evs[0], "--out", tmp_path / "one")  # nothing to group across: no such table
     assert r.returncode == 0 and "grouped across" not in (tmp_path / "one" / "README.md").read_text()

@@ -7,22 +7,18 @@ import sys
 from pathlib import Path
 
 import pytest
+from lvscli import lvs
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _lvs(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "lvs.cli.app", *map(str, args)], capture_output=True, text=True, cwd=cwd,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
 @pytest.mark.slow
 def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     out = tmp_path / "rep"
-    r = _lvs("reproduce", "--scale", "smoke", "--out", out)
+    r = lvs("reproduce", "--scale", "smoke", "--out", out)
     assert r.returncode == 0, r.stderr[-3000:]
     done = json.loads((out / "reproduce-done.json").read_text())
-    plan = _lvs("reproduce", "--scale", "smoke", "--out", out, "--dry-run").stdout.splitlines()
+    plan = lvs("reproduce", "--scale", "smoke", "--out", out, "--dry-run").stdout.splitlines()
     assert len(done["steps"]) == len(plan) and all(line.startswith("[done] ") and ": lvs " in line for line in plan)
     md = (out / "report" / "README.md").read_text()
     for title in ("## Table I:", "## Table II:", "## Table III:", "(curves-s0)", "(curves-s1)"):
@@ -38,16 +34,16 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
     assert "rgb-pbvs" in md and "pbvs-corr:" in md  # the depth-free PBVS on the estimate
     assert "rgb-dagger" in md and (out / "datasets" / "train-drv4-64").exists()  # the images-only DAgger rounds
     assert "rgb-tune" in md and (out / "runs" / "tune-lvs-rgb-drv4-s1" / "corr" / "model.safetensors").exists()  # tuned together
-    again = _lvs("reproduce", "--scale", "smoke", "--out", out)
+    again = lvs("reproduce", "--scale", "smoke", "--out", out)
     assert again.returncode == 0 and "[reproduce" not in again.stderr  # nothing redone
 
 
 def test_reproduce_bad_input(tmp_path):
-    r = _lvs("reproduce", "--scale", "huge", "--out", tmp_path / "x")
+    r = lvs("reproduce", "--scale", "huge", "--out", tmp_path / "x")
     assert r.returncode == 2 and "--scale" in r.stderr and not (tmp_path / "x").exists()
-    r = _lvs("reproduce", "--scale", "paper", "--out", tmp_path / "x", "--dry-run")
+    r = lvs("reproduce", "--scale", "paper", "--out", tmp_path / "x", "--dry-run")
     assert r.returncode == 0 and len(r.stdout.splitlines()) > 20 and not (tmp_path / "x").exists()
-    r = _lvs("reproduce", "--out", tmp_path / "x", "--only", "nothing-*")
+    r = lvs("reproduce", "--out", tmp_path / "x", "--only", "nothing-*")
     assert r.returncode == 2 and "--only" in r.stderr and not (tmp_path / "x").exists()
 
 
@@ -59,15 +55,15 @@ def test_reproduce_steps_are_locked_and_redo_runs_finished_ones_again(tmp_path):
     (out / "reproduce-done.json").write_text(json.dumps({"scale": "smoke", "steps": {"datagen-train": {"seconds": 1.0}}}))
     with open(out / ".steps" / "datagen-val.lock", "w") as held:  # another process is running datagen-val
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        r = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-val")
+        r = lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-val")
     assert r.returncode == 0 and "running in another lvs reproduce process; skipped" in r.stderr, r.stderr[-2000:]
     done = json.loads((out / "reproduce-done.json").read_text())
     assert list(done["steps"]) == ["datagen-train"] and not (out / "datasets" / "val-64").exists()
-    listed = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--dry-run").stdout
+    listed = lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--dry-run").stdout
     assert listed.startswith("[done] datagen-train:")
-    listed = _lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--redo", "datagen-*", "--dry-run").stdout
+    listed = lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--redo", "datagen-*", "--dry-run").stdout
     assert listed.startswith("datagen-train:")
-    r = _lvs("reproduce", "--scale", "smoke", "--out", out, "--redo", "nothing-*")
+    r = lvs("reproduce", "--scale", "smoke", "--out", out, "--redo", "nothing-*")
     assert r.returncode == 2 and "--redo" in r.stderr
     assert json.loads((out / "reproduce-done.json").read_text()) == done  # nothing changed by the refusals
 
