@@ -20,7 +20,7 @@ RES = 64
 
 def datagen(out, split="train", episodes=4, seed=0, workers=1, extra=()):
     r = lvs("datagen", "--out", out, "--split", split, "--episodes", episodes, "--seed", seed,
-                "--resolution", RES, "--workers", workers, "--shard-size", 2, *extra)
+            "--resolution", RES, "--workers", workers, "--shard-size", 2, *extra)
     assert r.returncode == 0, r.stderr[-3000:]
     return Path(out)
 

@@ -51,7 +51,7 @@ def test_another_driver_visits_other_states_labelled_by_the_oracle(plain, tmp_pa
 
 def test_a_bad_driver_is_one_line_and_writes_nothing(tmp_path):
     r = lvs("datagen", "--out", tmp_path / "x", "--split", "train", "--episodes", 2, "--resolution", RES,
-                "--driver", "no/such/run")
+            "--driver", "no/such/run")
     assert "unknown method" in one_line_exit2(r)
     assert not (tmp_path / "x").exists()
 
@@ -94,5 +94,5 @@ def test_the_policy_pretrains_on_a_union_and_refuses_a_val_extra(plain, tmp_path
     assert r.returncode == 2 and (out / "model.safetensors").exists()
     val = datagen(tmp_path / "val", split="val", episodes=1)
     assert "train-split" in one_line_exit2(lvs("pretrain", "--dataset", plain, "--extra-dataset", val,
-                                                    "--out", tmp_path / "q", "--steps", 1))
+                                               "--out", tmp_path / "q", "--steps", 1))
     assert not (tmp_path / "q").exists()

@@ -152,8 +152,8 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
                              checkpoint_every=2))
     out = tmp_path / "res"
     r = lvs("eval", "--dataset", eval_dataset, "--out", out, "--episodes", 3, "--method", run_dir,
-             "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method",
-             f"{run_dir}@sift", "--method", sib, "--video", 2)
+            "--method", f"{run_dir}@smooth5@sigma4@coverage0.8", "--method", f"{run_dir}@dis", "--method",
+            f"{run_dir}@sift", "--method", sib, "--video", 2)
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads((out / "results.json").read_text())
     assert set(res["methods"]) == {"lvs64", "lvs64@sigma4@coverage0.8@smooth5", "lvs64@dis", "lvs64@sift", "loco64"}

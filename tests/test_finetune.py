@@ -143,7 +143,7 @@ def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
                                    checkpoint_every=60))
     out = tmp_path / "ft"
     r = lvs("finetune", "--init", init, "--out", out, "--steps", "4000", "--val", test, "--eval-every", "1000",
-             "--checkpoint-every", "1000", "--learning-starts", "500", "--lr", "1e-4", "--threads", "1", timeout=3600)
+            "--checkpoint-every", "1000", "--learning-starts", "500", "--lr", "1e-4", "--threads", "1", timeout=3600)
     assert r.returncode == 0, r.stderr[-2000:]
     evals = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if "eval_success_rate" in l]
     first, last = evals[0]["eval_success_rate"], evals[-1]["eval_success_rate"]
@@ -152,8 +152,8 @@ def test_finetune_raises_test_success_over_the_pretrained_policy(tmp_path):
 
 def _short_finetune(init, out, *extra):
     return lvs("finetune", "--init", init, "--out", out, "--steps", "8", "--batch-size", "16", "--learning-starts", "32",
-                "--buffer-size", "200", "--scene", "textured_0000", "--workers", "0", "--no-compile", "--threads", "1",
-                *extra)
+               "--buffer-size", "200", "--scene", "textured_0000", "--workers", "0", "--no-compile", "--threads", "1",
+               *extra)
 
 
 @pytest.mark.parametrize("option", ["coords", "memory"])

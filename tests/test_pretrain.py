@@ -114,14 +114,14 @@ def test_bad_inputs(tiny_datasets, tmp_path):
     assert r.returncode == 0, r.stderr[-1000:]
     (out / "checkpoints" / "step-0000004" / "model.safetensors").write_bytes(b"garbage")
     one_line_exit2(lvs("pretrain", "--dataset", train, "--out", out, "--steps", "8", "--batch-size", "8",
-                         "--checkpoint-every", "2"), "corrupt")
+                       "--checkpoint-every", "2"), "corrupt")
 
 
 def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tiny_datasets, tmp_path):
     train, _ = tiny_datasets
     out = tmp_path / "nan"
     r = lvs("pretrain", "--dataset", train, "--out", out, "--steps", "50", "--batch-size", "8",
-             "--checkpoint-every", "1", "--lr", "1e30")
+            "--checkpoint-every", "1", "--lr", "1e30")
     assert r.returncode == 3, r.stderr[-1000:]
     assert "Traceback" not in r.stderr and "kept the checkpoint" in r.stderr
     cks = sorted((out / "checkpoints").glob("step-*[0-9]"))

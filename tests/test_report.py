@@ -49,7 +49,7 @@ def report_inputs(tiny_datasets, tmp_path_factory):
     runs = [run(PretrainConfig(dataset=train, model="lvs", out=root / f"lvs-s{s}", steps=3, batch_size=16, seed=s,
                                checkpoint_every=3)) for s in (0, 1)]
     r = lvs("eval", "--dataset", test, "--out", root / "ev", "--method", "oracle", "--method", runs[0],
-             "--method", runs[1], "--method", f"{runs[0]}@smooth5", "--video", 1)
+            "--method", runs[1], "--method", f"{runs[0]}@smooth5", "--video", 1)
     assert r.returncode == 0, r.stderr[-2000:]
     return root, runs, root / "ev"
 
