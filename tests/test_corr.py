@@ -240,18 +240,20 @@ def test_bad_estimators_are_one_line_and_exit_2(corr_run, tiny_datasets, tmp_pat
     (other / "config.json").write_text(json.dumps(cfg))
     (other / "model.safetensors").write_bytes((corr_run / "model.safetensors").read_bytes())
     r = lvs("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
-    assert r.returncode == 2 and "trained at 128x128" in r.stderr
+    one_line_exit2(r, "trained at 128x128")
     cfg["model"]["resolution"] = 64
     (other / "config.json").write_text(json.dumps(cfg))
     (other / "model.safetensors").write_bytes(b"not a safetensors file")
     r = lvs("eval", "--dataset", test, "--out", tmp_path / "e", "--method", f"{pre}@corr:{other}", "--episodes", 1)
-    assert r.returncode == 2 and "corrupt" in r.stderr and not (tmp_path / "e").exists()
+    one_line_exit2(r, "corrupt")
+    assert not (tmp_path / "e").exists()
     with pytest.raises(Exception, match="not a correspondence estimator"):
         gym.make("lvs/ServoNav-v0", resolution=64, correspondence=f"learned:{pre}")
     r = lvs("pretrain", "--dataset", test, "--model", "corr", "--out", tmp_path / "c")
-    assert r.returncode == 2 and "train split" in r.stderr
+    one_line_exit2(r, "train split")
     r = lvs("pretrain", "--dataset", train, "--model", "corr", "--out", tmp_path / "c0", "--steps", 0)  # 0 is not "the default"
-    assert r.returncode == 2 and "--steps must be positive" in r.stderr and not (tmp_path / "c0").exists()
+    one_line_exit2(r, "--steps must be positive")
+    assert not (tmp_path / "c0").exists()
 
 
 def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets, tiny_val, tmp_path):
@@ -270,14 +272,16 @@ def test_policy_trained_and_finetuned_on_estimated_maps(corr_run, tiny_datasets,
     gt_pre = tmp_path / "pre-gt"  # a policy trained on GT maps, finetuned on the estimate (--corr)
     assert lvs("pretrain", "--dataset", train, "--model", "lvs", "--out", gt_pre, "--steps", 2).returncode == 0
     r = lvs("finetune", "--init", gt_pre, "--corr", gt_pre, "--out", tmp_path / "bad", "--steps", 4)
-    assert r.returncode == 2 and "not a correspondence estimator" in r.stderr and not (tmp_path / "bad").exists()
+    one_line_exit2(r, "not a correspondence estimator")
+    assert not (tmp_path / "bad").exists()
     ft = tmp_path / "ft"
     r = lvs("finetune", "--init", gt_pre, "--corr", corr_run, "--out", ft, "--steps", 4, "--batch-size", 16, "--learning-starts", 32, "--buffer-size", 200,
             "--scene", "textured_0000", "--workers", 1, "--no-compile", "--threads", 1, "--val", tiny_val, "--eval-every", 4)
     assert r.returncode == 0, r.stderr[-2000:]
     assert json.loads((ft / "best" / "config.json").read_text())["model"]["corr"] == str(corr_run.resolve())
     r = lvs("pretrain", "--dataset", train, "--model", "siamese", "--corr", corr_run, "--out", tmp_path / "s")
-    assert r.returncode == 2 and "--corr applies to --model lvs" in r.stderr and not (tmp_path / "s").exists()
+    one_line_exit2(r, "--corr applies to --model lvs")
+    assert not (tmp_path / "s").exists()
 
 
 def test_match_targets_point_at_the_goal_cell_of_the_pooled_gt_offset(tiny_datasets):

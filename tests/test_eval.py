@@ -169,7 +169,7 @@ def test_eval_trained_policy_with_correspondence_sources(eval_dataset, tiny_data
     assert n_frames == steps + 2 * 4
     assert all(m["episodes"] == 3 for m in res["methods"].values())
     r = lvs("eval", "--dataset", eval_dataset, "--out", tmp_path / "c", "--method", f"{run_dir}@blur3")
-    assert r.returncode == 2 and "@blur3" in r.stderr
+    one_line_exit2(r, "@blur3")
 
 
 def _gt_view_pairs(scene, seed: int, n: int = 3):

@@ -153,7 +153,8 @@ def test_detector_suite_needs_object_goals(tiny_datasets, tmp_path):
     one_line_exit2(r, "has none")
     assert not (tmp_path / "d").exists()
     r = lvs("eval", "--dataset", tiny_datasets[1], "--out", tmp_path / "d", "--suite", "detector", "--method", "oracle")
-    assert r.returncode == 2 and "does not read the crop" in r.stderr and not (tmp_path / "d").exists()
+    one_line_exit2(r, "does not read the crop")
+    assert not (tmp_path / "d").exists()
 
 
 def test_object_goals_without_furniture_are_one_line_and_exit_2(tmp_path):
@@ -180,7 +181,8 @@ def test_finetune_goal_reaches_the_training_env(tmp_path):
     with pytest.raises(UserError, match="no furniture"):
         FinetuneConfig(out=tmp_path / "o", model="lvs", goal="object")  # the default train scenes include nontextured ones
     r = lvs("finetune", "--model", "lvs", "--goal", "objects", "--out", tmp_path / "x")
-    assert r.returncode == 2 and "unknown --goal" in r.stderr and not (tmp_path / "x").exists()
+    one_line_exit2(r, "unknown --goal")
+    assert not (tmp_path / "x").exists()
 
 
 def test_mixed_goals_are_about_half_crops_where_there_is_furniture():
@@ -206,7 +208,8 @@ def test_crop_share_draws_crops_on_furnished_scenes_and_view_goals_anywhere(tmp_
         ServoNavEnv(scenes=["nontextured_0000"], resolution=64, goal="mixed", crop_share=0.5)
     assert env_kwargs(FinetuneConfig(out=tmp_path / "ft", model="lvs", goal="mixed", crop_share=0.5), 128)["crop_share"] == 0.5
     r = lvs("finetune", "--model", "lvs", "--crop-share", "0.5", "--out", tmp_path / "x")
-    assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "x").exists()
+    one_line_exit2(r, "needs --goal mixed")
+    assert not (tmp_path / "x").exists()
     # datagen: the env draws the scenes, so a crop share of 1 is all crops even on a split with bare scenes
     r = lvs("datagen", "--split", "val", "--goal", "mixed", "--crop-share", 1, "--episodes", 2, "--resolution", 64,
             "--out", tmp_path / "d")
@@ -214,7 +217,8 @@ def test_crop_share_draws_crops_on_furnished_scenes_and_view_goals_anywhere(tmp_
     meta = json.loads((tmp_path / "d" / "meta" / "lvs.json").read_text())
     assert all(e["extra"]["goal_object"] >= 0 and e["scene"].startswith("textured") for e in meta["episodes"])
     r = lvs("datagen", "--split", "val", "--crop-share", 0.5, "--episodes", 2, "--resolution", 64, "--out", tmp_path / "v")
-    assert r.returncode == 2 and "needs --goal mixed" in r.stderr and not (tmp_path / "v").exists()
+    one_line_exit2(r, "needs --goal mixed")
+    assert not (tmp_path / "v").exists()
 
 
 def test_task_success_is_each_goals_own_success():

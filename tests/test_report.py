@@ -5,7 +5,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from lvscli import lvs
+from lvscli import lvs, one_line_exit2
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
@@ -86,7 +86,8 @@ def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
     other = tmp_path / "ev-test2"
     assert lvs("eval", "--dataset", other_test, "--out", other, "--method", "oracle").returncode == 0
     r = lvs("report", "page", ev, other, "--out", out)
-    assert r.returncode == 2 and "different test datasets" in r.stderr and not out.exists()
+    one_line_exit2(r, "different test datasets")
+    assert not out.exists()
     # a val-split evaluation goes on the page beside the test one, marked as a choice, not a score
     val_ev = tmp_path / "ev-val"
     assert lvs("eval", "--dataset", tiny_val, "--out", val_ev, "--method", "oracle").returncode == 0
@@ -96,7 +97,8 @@ def test_report_page_bad_input(report_inputs, tiny_val, tmp_path):
     assert md.index("Scored on") < md.index("Choices made on val")
     before = (out / "index.html").read_text()
     r = lvs("report", "page", *runs, "--out", out)
-    assert r.returncode == 2 and "--overwrite" in r.stderr and (out / "index.html").read_text() == before
+    one_line_exit2(r, "--overwrite")
+    assert (out / "index.html").read_text() == before
 
 
 def test_seeds_group_across_a_field_added_later_with_default_none(tmp_path):

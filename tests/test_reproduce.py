@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from lvscli import lvs
+from lvscli import lvs, one_line_exit2
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,11 +40,13 @@ def test_reproduce_smoke_end_to_end_and_resume(tmp_path):
 
 def test_reproduce_bad_input(tmp_path):
     r = lvs("reproduce", "--scale", "huge", "--out", tmp_path / "x")
-    assert r.returncode == 2 and "--scale" in r.stderr and not (tmp_path / "x").exists()
+    one_line_exit2(r, "--scale")
+    assert not (tmp_path / "x").exists()
     r = lvs("reproduce", "--scale", "paper", "--out", tmp_path / "x", "--dry-run")
     assert r.returncode == 0 and len(r.stdout.splitlines()) > 20 and not (tmp_path / "x").exists()
     r = lvs("reproduce", "--out", tmp_path / "x", "--only", "nothing-*")
-    assert r.returncode == 2 and "--only" in r.stderr and not (tmp_path / "x").exists()
+    one_line_exit2(r, "--only")
+    assert not (tmp_path / "x").exists()
 
 
 def test_reproduce_steps_are_locked_and_redo_runs_finished_ones_again(tmp_path):
@@ -64,7 +66,7 @@ def test_reproduce_steps_are_locked_and_redo_runs_finished_ones_again(tmp_path):
     listed = lvs("reproduce", "--scale", "smoke", "--out", out, "--only", "datagen-train", "--redo", "datagen-*", "--dry-run").stdout
     assert listed.startswith("datagen-train:")
     r = lvs("reproduce", "--scale", "smoke", "--out", out, "--redo", "nothing-*")
-    assert r.returncode == 2 and "--redo" in r.stderr
+    one_line_exit2(r, "--redo")
     assert json.loads((out / "reproduce-done.json").read_text()) == done  # nothing changed by the refusals
 
 
