@@ -124,7 +124,7 @@ class GoalMemory:
 
     - ``commit``: near the goal a single view says little about where the goal is (the baseline is
       small against the scene's depth), and the regressor, read there, mostly says "ahead" while the
-      robot passes by it (README, session 33).
+      robot passes by it (docs/images-only-history.md, session 33).
     - ``keep``: where the estimator finds little of the goal view in the current image (the map's
       co-visible share below ``keep``), the goal has mostly left the field of view and the reading's
       bearing is a guess (a median error of 94 degrees below a 10% share, session 33).

@@ -1,4 +1,4 @@
-"""What a memory for the clearance check would have done on a servo's own steps (README, session 43):
+"""What a memory for the clearance check would have done on a servo's own steps (docs/images-only-history.md, session 43):
 ``uv run python scripts/clearance_replay.py DATASET METHOD OUT.json --episodes 13,21,...``.
 
 Drives METHOD (any method guarded by ``@safe:RUN``) on the chosen episodes of DATASET and logs, at

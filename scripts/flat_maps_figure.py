@@ -1,5 +1,5 @@
 """The estimator's map beside the GT map on first frames of flat-shaded and textured val pairs
-(README, session 42): ``uv run python scripts/flat_maps_figure.py DATASET OUT.png [--episodes 169,148,10,0]``.
+(docs/images-only-history.md, session 42): ``uv run python scripts/flat_maps_figure.py DATASET OUT.png [--episodes 169,148,10,0]``.
 
 Each row: the current image, the goal image, the estimate of ``--corr`` (default
 ``models/corr-128-ft4``) and the GT map; a map's colour is its offset (red du, green dv), black where

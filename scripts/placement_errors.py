@@ -1,4 +1,4 @@
-"""How far from the goal a pose servo's readings place it (README, session 42):
+"""How far from the goal a pose servo's readings place it (docs/images-only-history.md, session 42):
 ``uv run python scripts/placement_errors.py DATASET METHOD OUT.json``, or
 ``uv run python scripts/placement_errors.py --from OUT.json`` to summarise a log already written.
 

@@ -1,4 +1,4 @@
-"""Replay a pose servo's episodes step by step, beside the truth (README, session 39).
+"""Replay a pose servo's episodes step by step, beside the truth (docs/images-only-history.md, session 39).
 
     uv run python scripts/servo_replay.py DATASET METHOD OUT.json [--episodes 0,5,9 | --failures EPISODES.csv]
         [--also CORR_RUN] [--summary]

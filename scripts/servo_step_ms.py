@@ -1,4 +1,4 @@
-"""Time one servo step of a shipped pose servo, compiled, on real weights (README, session 41).
+"""Time one servo step of a shipped pose servo, compiled, on real weights (docs/images-only-history.md, session 41).
 
     uv run python scripts/servo_step_ms.py [--runs models/pose-128-ft4-s0,...] [--steps 100] [--label NAME]
 

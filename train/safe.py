@@ -10,7 +10,7 @@ none has, the one with most room. Two ways of reading an action's free distance 
 - ``recall`` N (:class:`ObstacleMemory`): also how far the robot's centre can move before it nears
   an obstacle that this step's reading and the last N steps' readings mark, on a grid carried along
   by the odometry of the executed steps. The collisions the check lets through are misreads of
-  obstacles beside the robot, mostly out of its 90-degree view (README, session 42), which earlier
+  obstacles beside the robot, mostly out of its 90-degree view (docs/images-only-history.md, session 42), which earlier
   frames saw ahead.
 """
 

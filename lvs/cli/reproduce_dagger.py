@@ -1,4 +1,4 @@
-"""The images-only DAgger steps of ``lvs reproduce`` (README "DAgger for the policy"): rounds of
+"""The images-only DAgger steps of ``lvs reproduce`` (docs/images-only-history.md, "DAgger for the policy"): rounds of
 train episodes driven by the images-only servo of the round before, labelled by the oracle at every
 state it visits; the policy pretrained on the estimator's maps of their union; then each seed's
 policy and the estimator tuned together on that union (``lvs pretrain --tune-corr``), chosen on val
