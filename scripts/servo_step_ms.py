@@ -1,6 +1,6 @@
 """Time one servo step of a shipped pose servo, compiled, on real weights (docs/images-only-history.md, session 41).
 
-    uv run python scripts/servo_step_ms.py [--runs models/pose-128-ft4-s0,...] [--steps 100] [--label NAME]
+    uv run python scripts/servo_step_ms.py [--runs models/pose-128-ft4-s0,...] [--corr CORR_RUN] [--steps 100] [--label NAME]
 
 Prints one JSON line of medians in ms: one estimator pass with the goal's features kept, the
 mirrored pair of passes, the regressors at batch 1, the mirrored reading, the whole pose step and
@@ -16,6 +16,7 @@ between runs more than the change being measured:
     done
 
 (run from a checkout's root, the script imports that checkout's packages and reads its models).
+Two estimators on one checkout alternate the same way, ``--corr A --label a`` then ``--corr B --label b``.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", default="models/pose-128-ft4-s0,models/pose-128-ft4-s1,models/pose-128-ft4-s2",
                     help="pose run folders joined as one ensemble (comma-separated)")
+    ap.add_argument("--corr", default=None, help="an estimator run every member reads instead of its own (RUN@corr:CORR_RUN)")
     ap.add_argument("--clearance", default="models/clearance-128", help="the clearance run of @safe")
     ap.add_argument("--steps", type=int, default=100, help="timed steps per figure (after two warm-up steps)")
     ap.add_argument("--label", default="", help="a name printed with the figures")
@@ -51,7 +53,7 @@ def main() -> None:
     from train.safe import SafeController
     from train.poseservo import PoseController
 
-    pose = PoseController.from_run([Path(r) for r in args.runs.split(",")])
+    pose = PoseController.from_run([Path(r) for r in args.runs.split(",")], corr=args.corr and Path(args.corr))
     pose.mirror = True
     safe = SafeController(pose, load_clearance(Path(args.clearance)), clear=2.0)  # never clear: always checks
     est, forward = pose.readers[0][0], pose.readers[0][1]
