@@ -1,6 +1,6 @@
 """Average the weights of a finetune run's val snapshots (SWA over one run; BatchNorm running
 statistics are averaged too, the batch counters taken from the last) into a run folder ``lvs eval``
-takes as a method. Tried on val for the object-goal recipe and not chosen (README, "Object goals").
+takes as a method. Tried on val for the object-goal recipe and not chosen (docs/object-goals-history.md).
 
     .venv/bin/python scripts/average_snapshots.py RUN FIRST LAST OUT
 

@@ -5,7 +5,7 @@ object-reached rate by the crop's share of the image.
     .venv/bin/python scripts/framing_misses.py DATASET RUN[@option...] N
 
 prints the rate per quartile of crop area and, over the failures, how many ever had the size
-within the reach tolerance and how many ever had IoU >= 0.5 (the README's "Aligning in place")."""
+within the reach tolerance and how many ever had IoU >= 0.5 (docs/object-goals-history.md, "Aligning in place")."""
 
 import sys
 

@@ -46,7 +46,7 @@ def object_steps(steps: list, s: Scale, d: Path, r: Path, ds: dict, ev: Path, wo
     steps.append(("eval-objects-detector", ["eval", "--dataset", ds["test-object"], "--out", ev / "objects-detector", "--suite",
                                             "detector", "--method", "ibvs", *method_args(mixed)]))
     steps.append(("eval-objects-view", ["eval", "--dataset", ds["test"], "--out", ev / "objects-view", *method_args(mixed)]))  # view goals
-    # the crop-heavy, wider recipe (README "A wider network"): crops in half of the episodes, --coords --head-hidden 256
+    # the crop-heavy, wider recipe (docs/object-goals-history.md, "A wider network"): crops in half of the episodes, --coords --head-hidden 256
     for k, split, n, sd in (("train-mixed50", "train", 3 * s.train // 2, 3), ("val-mixed50", "val", 10 * s.val // 3, 0)):
         ds[k] = d / f"{k}-{s.resolution}"
         steps.append((f"datagen-{k}", ["datagen", "--out", ds[k], "--split", split, "--goal", "mixed", "--crop-share", 0.5,
