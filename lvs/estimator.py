@@ -51,7 +51,10 @@ class Estimator:
         self._encode, self._match = self.net.encode, self.net.match
         if self.compiled:
             print(f"compiling the estimator {self.run} (torch.compile, once per process) ...", file=sys.stderr, flush=True)
-            blank = torch.zeros(1, 3, self.cfg.resolution, self.cfg.resolution, device=device)
+            # a blank image made as a step makes one (uint8 H x W x 3, permuted: channels-last strides),
+            # so that the first step does not compile again (TorchDynamo guards on strides), where the
+            # mirror thread may be running another compiled network (a compile then breaks it)
+            blank = self.net.normalise(torch.zeros(1, self.cfg.resolution, self.cfg.resolution, 3, dtype=torch.uint8, device=device))
             self._encode = compiled(self.net.encode, blank, what=f"the estimator {self.run}")
             with torch.inference_mode():
                 f = self._encode(blank.clone())  # features made in inference mode, as in a servo step

@@ -97,7 +97,15 @@ def compiled(fn, *example, what: str):
     same kernels, so the same values bit for bit, but no Python between them, so two threads of
     one servo step (``mirror_thread``) do not wait on each other for Python's lock. On this 2-core
     CPU two estimator passes on two threads took 12.3 and 15.4 ms each with the Python wrapper and
-    11.5 and 11.5 ms with this one (one pass alone: 10.6-11.1 ms)."""
+    11.5 and 11.5 ms with this one (one pass alone: 10.6-11.1 ms).
+
+    The weights are frozen into the graph (TorchInductor's ``freezing``): constants, so its
+    convolutions run prepacked through oneDNN. Unfrozen, PyTorch runs a batch-1 3x3 convolution
+    of under 20,480 input values through its slow im2col path, which is every convolution of the
+    pose regressor and two of the estimator's backbone (README, Benchmarks: the regressors' batch-1
+    read took half the time frozen). Each network is compiled for its own instance, so two
+    estimators in one process keep their own weights; a network whose weights change after this
+    call must be compiled again (the servo's never change)."""
     import torch
 
     from lvs.errors import UserError
@@ -108,11 +116,15 @@ def compiled(fn, *example, what: str):
     # estimators (lvs benchmark, an ensemble across estimators, lvs eval's methods) would otherwise
     # fall back to eager, silently slow, from the fifth estimator on (two graphs each, below)
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+    import torch._inductor.config
+
     fast = torch.compile(fn, dynamic=False, options={"cpp_wrapper": True})
+    # freezing as torch.compile's option is not applied (torch 2.11: the batch-1 regressors ran as slow
+    # as unfrozen); as TorchInductor's config while these calls compile the graphs, it is
     try:  # a servo step calls it in one of two ways, each its own compiled graph (TorchDynamo guards on them)
-        with torch.no_grad():
+        with torch._inductor.config.patch(freezing=True), torch.no_grad():
             fast(*example)  # normal tensors without grad: the pose regressor, the clearance check
-        with torch.inference_mode():
+        with torch._inductor.config.patch(freezing=True), torch.inference_mode():
             fast(*_cloned(example))  # tensors made in inference mode: the estimator's
     except Exception as e:  # no C++ compiler, an unsupported platform
         raise UserError(f"torch.compile of {what} failed ({type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}); "

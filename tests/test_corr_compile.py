@@ -30,7 +30,8 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
     rgb, goal = data.rgb[:3], data.goal_rgb[data.goal_of[:3]]
     for flip in (False, True):
         a = np.stack([eager.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
-        b = np.stack([fast.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
+        with _dynamo.config.patch(error_on_recompile=True):  # compiled on inputs laid out as a step's: no compile in a step
+            b = np.stack([fast.estimate(r, g, flip=flip) for r, g in zip(rgb, goal)])
         same = a[..., 2] == b[..., 2]
         assert same.mean() > 0.999  # a pixel exactly at the validity threshold may flip
         np.testing.assert_allclose(b[..., :2][same], a[..., :2][same], atol=1e-2)
@@ -45,18 +46,30 @@ def test_compiled_servo_networks_act_as_eager_ones_and_lvs_eval_records_it(corr_
     net, guard = build_pose(PoseConfig(resolution=data.resolution)).eval(), build_clearance(ClearanceModel(resolution=data.resolution)).eval()
     slow_ctrl = SafeController(PoseController(net, estimator=eager), guard, clear=1.0)
     monkeypatch.setenv(COMPILE_ENV, "1")
-    fast_ctrl = SafeController(PoseController(net, estimator=fast), guard, clear=1.0)
+    fast_ctrl = SafeController(PoseController(net, estimator=Estimator(corr_run, data.resolution, compile=True)), guard, clear=1.0)
     monkeypatch.delenv(COMPILE_ENV)
     assert fast_ctrl._forward is not guard and fast_ctrl.inner._forward is not net
-    for r, g in zip(rgb, goal):
-        acts = [c.act({"rgb": r, "goal_rgb": g}, {}) for c in (slow_ctrl, fast_ctrl)]
-        assert acts[0] == acts[1]
-        np.testing.assert_allclose(fast_ctrl.last_free, slow_ctrl.last_free, atol=1e-4)
-        np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
-    # mirrored, with the flipped side and the check on the second core where there is one: no
-    # network compiles again during a step (compiled() made both graphs a step calls)
-    slow_ctrl.inner.mirror = fast_ctrl.inner.mirror = True
+    # the weights are frozen into each graph: a second regressor of other weights, compiled in the
+    # same process, reads with its own (not the first's)
+    from lvs.proc import compiled
+    from train.pose import CELLS
+
+    other = build_pose(PoseConfig(resolution=data.resolution)).eval()
+    x = torch.randn(1, 3, CELLS, CELLS)
+    with torch.no_grad():
+        assert (other(x) - net(x)).abs().max() > 1e-2
+        for n in (net, other):
+            np.testing.assert_allclose(compiled(n, torch.zeros(1, 3, CELLS, CELLS), what="a regressor")(x), n(x), atol=1e-5)
+    # from the first step on, mirrored too, with the flipped side and the check on the second core
+    # where there is one: no network compiles during a step (compiled() made both graphs a step
+    # calls, on inputs laid out as a step's; a compile beside a running network breaks it)
     with _dynamo.config.patch(error_on_recompile=True):
+        for r, g in zip(rgb, goal):
+            acts = [c.act({"rgb": r, "goal_rgb": g}, {}) for c in (slow_ctrl, fast_ctrl)]
+            assert acts[0] == acts[1]
+            np.testing.assert_allclose(fast_ctrl.last_free, slow_ctrl.last_free, atol=1e-4)
+            np.testing.assert_allclose(fast_ctrl.last_pose, slow_ctrl.last_pose, atol=1e-3)
+        slow_ctrl.inner.mirror = fast_ctrl.inner.mirror = True
         for r, g in zip(rgb, goal):
             acts = [c.act({"rgb": r, "goal_rgb": g}, {}) for c in (slow_ctrl, fast_ctrl)]
             assert acts[0] == acts[1]

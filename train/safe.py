@@ -122,9 +122,8 @@ class SafeController:
         self.memory = ObstacleMemory(recall) if recall else None
         self._forward = net  # through torch.compile under lvs eval --compile
         if compile_default():
-            import torch
-
-            self._forward = compiled(net, torch.zeros(1, 3, SIDE, SIDE), what="the clearance check")
+            blank = net.tensor(np.zeros((1, SIDE, SIDE, 3), np.uint8))  # as a step makes it (channels-last strides): no compile in a step
+            self._forward = compiled(net, blank, what="the clearance check")
         self.name = name or f"{inner.name}@safe"
         self.last_free: np.ndarray | None = None
         self.overrides = 0  # steps where the action was changed, since construction

@@ -199,7 +199,7 @@ def evaluate(
     backend: Annotated[str, typer.Option(help="Where chunks of each method's episodes run: " + BACKEND_HELP)] = "local",
     ray_address: Annotated[Optional[str], typer.Option(help=RAY_ADDRESS_HELP)] = None,
     workers: Annotated[int, typer.Option(help="With --backend ray and no --ray-address: CPUs of the local Ray instance.")] = 2,
-    compile: Annotated[bool, typer.Option("--compile", help="Run the servo networks (learned correspondence estimator, pose regressor, clearance check) through torch.compile (TorchInductor; needs a C++ compiler): on a CPU the estimator runs 1.25-1.5x faster (lvs benchmark), its maps equal up to float rounding; compiles once per process (seconds to a minute). Recorded in results.json.")] = False,
+    compile: Annotated[bool, typer.Option("--compile", help="Run the servo networks (learned correspondence estimator, pose regressor, clearance check) through torch.compile (TorchInductor; needs a C++ compiler): on a CPU the estimator runs 1.25-1.5x faster (lvs benchmark), its maps equal up to float rounding; the weights are frozen into the graphs, which halves the pose regressors' batch-1 read; compiles once per process (seconds to a minute). Recorded in results.json.")] = False,
 ) -> None:
     """Score controllers on the same held-out episodes: success overall / short / long / per family with 95% intervals, SPL, final errors, collisions."""
     from eval.runner import EvalConfig, run
